@@ -1,0 +1,560 @@
+"""What the dataset decides, shared by every algorithm in `algos/`.
+
+The data path, one function per step:
+    resolve a name or a path  ->  download (cached)  ->  parse to trajectories
+    ->  sparsify the rewards  ->  evaluation env  ->  score.
+
+Everything an algorithm needs is on the `OfflineDataset` that `load_dataset` returns.
+Errors a user can act on (bad name, bad file, no network, ...) are raised as `DatasetError`
+with a one-line message; the scripts print it and exit with status 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import http.client
+import json
+import os
+import re
+import socket
+import urllib.error
+import urllib.request
+from pathlib import Path
+from typing import Callable
+
+import gymnasium as gym
+import h5py
+import numpy as np
+
+# ---------------------------------------------------------------------------------------------
+# Registry
+# ---------------------------------------------------------------------------------------------
+
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2"
+ROBOMIMIC_URL = "https://huggingface.co/datasets/robomimic/robomimic_datasets/resolve/main/v1.5"
+
+# env family -> (gymnasium name, D4RL reference min (random) and max (expert) returns)
+D4RL_ENVS = {
+    "halfcheetah": ("HalfCheetah", -280.178953, 12135.0),
+    "hopper": ("Hopper", -20.272305, 3234.3),
+    "walker2d": ("Walker2d", 1.629008, 4592.3),
+}
+D4RL_SPLITS = ("medium", "medium-replay", "medium-expert")
+D4RL_ENV_VERSION = "v4"  # v4 keeps the MuJoCo model of the v3 envs the D4RL v2 data came from
+D4RL_MAX_EPISODE_STEPS = 1000
+
+# dataset name -> (task folder in the robomimic repo, robosuite env name)
+ROBOMIMIC_SETS = {"lift-mg": ("lift", "Lift"), "can-mg": ("can", "PickPlaceCan")}
+ROBOMIMIC_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
+ROBOMIMIC_HORIZON = 400
+
+DATASETS = tuple(f"{env}-{split}" for env in D4RL_ENVS for split in D4RL_SPLITS) + tuple(ROBOMIMIC_SETS)
+
+D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+
+
+class DatasetError(Exception):
+    """A problem the user can fix (bad name, bad file, no network); its message is one line."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Resolve a name or path, and download
+# ---------------------------------------------------------------------------------------------
+
+
+def cache_dir() -> Path:
+    """D4RL's own cache folder, so files D4RL users already have are reused."""
+    return Path(os.environ.get("D4RL_DATASET_DIR", "~/.d4rl/datasets")).expanduser()
+
+
+def dataset_url(name: str) -> str:
+    """Canonical download URL of a registered dataset name (`-v2` suffix optional)."""
+    name = canonical_name(name)
+    if name in ROBOMIMIC_SETS:
+        return f"{ROBOMIMIC_URL}/{ROBOMIMIC_SETS[name][0]}/mg/low_dim_sparse_v15.hdf5"
+    env, split = name.split("-", 1)
+    return f"{D4RL_URL}/{env}_{split.replace('-', '_')}-v2.hdf5"
+
+
+def cache_path(name: str) -> Path:
+    """Where a registered dataset lives on disk: D4RL's file name, robomimic's beside it."""
+    name = canonical_name(name)
+    if name in ROBOMIMIC_SETS:
+        return cache_dir() / f"robomimic_{ROBOMIMIC_SETS[name][0]}_mg_low_dim_sparse_v15.hdf5"
+    return cache_dir() / dataset_url(name).rsplit("/", 1)[1]
+
+
+def canonical_name(name: str) -> str:
+    """`hopper-medium-replay-v2` -> `hopper-medium-replay`; raises on an unknown name."""
+    base = name.lower().removesuffix("-v2")
+    if base not in DATASETS:
+        raise DatasetError(
+            f"unknown dataset {name!r}: use one of {', '.join(DATASETS)}, or a path to an .hdf5 file"
+        )
+    return base
+
+
+def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float = 30.0) -> Path:
+    """Fetch `url` to `path` through `<path>.part`, resuming a previous partial transfer.
+
+    The final name only ever holds a complete file: it appears by an atomic rename once every
+    byte the server announced has arrived. An interrupted transfer leaves `<path>.part` for the
+    next call to resume with an HTTP Range request (or restart if the server ignores Range).
+    """
+    from tqdm import tqdm
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    part = path.with_name(path.name + ".part")
+    have = part.stat().st_size if part.exists() else 0
+    request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
+    place_hint = f"download it yourself and place it at {path}"
+    try:
+        response = urllib.request.urlopen(request, timeout=timeout_s)
+    except urllib.error.HTTPError as err:
+        if err.code == 416 and have:  # the partial file is already complete
+            os.replace(part, path)
+            return path
+        raise DatasetError(f"server answered {err.code} {err.reason} for {url}: {place_hint}") from None
+    except (urllib.error.URLError, OSError) as err:
+        reason = getattr(err, "reason", err)
+        raise DatasetError(f"cannot reach {url} ({reason}): {place_hint}") from None
+
+    with response:
+        if response.status == 206:
+            total = have + int(response.headers.get("Content-Length", 0))
+            mode = "ab"
+        else:  # the server sent the whole file
+            have, mode = 0, "wb"
+            total = int(response.headers.get("Content-Length", 0))
+        try:
+            with open(part, mode) as out, tqdm(
+                total=total or None, initial=have, unit="B", unit_scale=True, desc=path.name
+            ) as bar:
+                while chunk := response.read(chunk_bytes):
+                    out.write(chunk)
+                    bar.update(len(chunk))
+        except (http.client.IncompleteRead, ConnectionError, socket.timeout, OSError) as err:
+            raise DatasetError(
+                f"download of {url} interrupted at {part.stat().st_size} bytes ({type(err).__name__}); "
+                f"run again to resume from {part}"
+            ) from None
+    got = part.stat().st_size
+    if total and got != total:
+        raise DatasetError(
+            f"download of {url} stopped at {got} of {total} bytes; run again to resume from {part}"
+        )
+    os.replace(part, path)
+    return path
+
+
+def fetch(name: str) -> Path:
+    """Path of a registered dataset, downloaded into the cache (and validated) if missing."""
+    path = cache_path(name)
+    if not path.exists():
+        download(dataset_url(name), path)
+        try:
+            detect_layout(path)
+        except DatasetError as err:
+            path.unlink()
+            raise DatasetError(f"downloaded file was not valid and has been deleted ({err})") from None
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Parse to trajectories
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class OfflineDataset:
+    """Transitions of whole trajectories laid back to back, with sparse rewards.
+
+    Trajectory i covers rows `traj_starts[i] : traj_starts[i] + traj_lengths[i]`.
+    """
+
+    name: str  # registered name, or the file's stem for a local path
+    benchmark: str  # "d4rl" or "robomimic"
+    env_id: str  # gymnasium id ("Hopper-v4") or robosuite env name ("Lift")
+    observations: np.ndarray  # (N, obs_dim) float32
+    actions: np.ndarray  # (N, act_dim) float32
+    next_observations: np.ndarray  # (N, obs_dim) float32
+    rewards: np.ndarray  # (N,) float64, sparse (see `sparsify`)
+    terminals: np.ndarray  # (N,) bool, as in the file (a timeout is not a terminal)
+    traj_starts: np.ndarray  # (M,) int64
+    traj_lengths: np.ndarray  # (M,) int64
+    traj_returns: np.ndarray  # (M,) float64: D4RL total return; robomimic 1 if successful else 0
+    env_args: dict | None = None  # robomimic: the file's env_args (robosuite.make arguments)
+
+    @property
+    def obs_dim(self) -> int:
+        return self.observations.shape[1]
+
+    @property
+    def act_dim(self) -> int:
+        return self.actions.shape[1]
+
+    @property
+    def num_trajectories(self) -> int:
+        return len(self.traj_starts)
+
+    def select(self, keep: np.ndarray) -> "OfflineDataset":
+        """The dataset restricted to the trajectories where `keep` (shape (M,), bool) is True."""
+        rows = np.repeat(keep, self.traj_lengths)
+        lengths = self.traj_lengths[keep]
+        return dataclasses.replace(
+            self,
+            observations=self.observations[rows],
+            actions=self.actions[rows],
+            next_observations=self.next_observations[rows],
+            rewards=self.rewards[rows],
+            terminals=self.terminals[rows],
+            traj_starts=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
+            traj_lengths=lengths,
+            traj_returns=self.traj_returns[keep],
+        )
+
+    def make_env(self, check: bool = True) -> gym.Env:
+        """One evaluation env; with `check`, fail clearly if its observations do not match the data."""
+        if self.benchmark == "d4rl":
+            return make_d4rl_env(self.env_id, self.obs_dim if check else None)
+        return make_robomimic_env(self.env_args, self.observations if check else None)
+
+    def make_envs(self, num_envs: int) -> "BatchedEnvs":
+        """`num_envs` evaluation envs that step together (the first one checked against the data)."""
+        return BatchedEnvs([self.make_env(check=i == 0) for i in range(num_envs)])
+
+    def score(self, episode_returns: np.ndarray, episode_successes: np.ndarray) -> np.ndarray:
+        """Per-episode score: D4RL normalized return x100 (0 = random, 100 = expert); robomimic 0/1."""
+        if self.benchmark == "d4rl":
+            return normalized_score(self.env_id, episode_returns)
+        return np.asarray(episode_successes, dtype=np.float64)
+
+
+def detect_layout(path: Path) -> str:
+    """"d4rl" or "robomimic" after checking the file opens, has the keys and consistent lengths."""
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise DatasetError(
+            f"{path} is not a readable HDF5 file ({err}); if it is a truncated download, delete it and run again"
+        ) from None
+    with f:
+        if "data" in f:
+            _check_robomimic(f, path)
+            return "robomimic"
+        missing = [k for k in D4RL_KEYS if k not in f]
+        if len(missing) < len(D4RL_KEYS):
+            if missing:
+                raise DatasetError(f"{path} lacks the D4RL keys {missing}")
+            lengths = {k: len(f[k]) for k in D4RL_KEYS}
+            if len(set(lengths.values())) != 1:
+                raise DatasetError(f"{path} has arrays of different lengths: {lengths}")
+            return "d4rl"
+    raise DatasetError(
+        f"{path} has neither the D4RL layout ({', '.join(D4RL_KEYS)}) nor the robomimic one (data/demo_N)"
+    )
+
+
+def _check_robomimic(f: h5py.File, path: Path) -> None:
+    if "env_args" not in f["data"].attrs:
+        raise DatasetError(f"{path}: data/ lacks the env_args attribute")
+    demos = list(f["data"].keys())
+    if not demos:
+        raise DatasetError(f"{path}: data/ holds no demos")
+    for demo in demos:
+        group = f["data"][demo]
+        keys = ["actions", "rewards", "dones"] + [f"{o}/{k}" for o in ("obs", "next_obs") for k in ROBOMIMIC_OBS_KEYS]
+        missing = [k for k in keys if k not in group]
+        if missing:
+            raise DatasetError(f"{path}: data/{demo} lacks {missing}")
+        lengths = {k: len(group[k]) for k in keys}
+        if len(set(lengths.values())) != 1:
+            raise DatasetError(f"{path}: data/{demo} has arrays of different lengths: {lengths}")
+
+
+def _demo_index(name: str) -> int:
+    match = re.fullmatch(r"demo_(\d+)", name)
+    return int(match.group(1)) if match else -1
+
+
+def trajectory_bounds(ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and lengths of trajectories from per-row end flags; a trailing piece is kept."""
+    last = np.flatnonzero(ends)
+    if len(last) == 0 or last[-1] != len(ends) - 1:
+        last = np.append(last, len(ends) - 1)
+    starts = np.concatenate([[0], last[:-1] + 1])
+    return starts.astype(np.int64), (last + 1 - starts).astype(np.int64)
+
+
+def sparsify(rewards: np.ndarray, traj_starts: np.ndarray, traj_lengths: np.ndarray) -> np.ndarray:
+    """The paper's sparsified rewards: 0 everywhere, each trajectory's total on its last step.
+
+    Totals are summed in float64 and stored in float64, so each trajectory's sum is preserved.
+    """
+    totals = np.add.reduceat(rewards.astype(np.float64), traj_starts)
+    sparse = np.zeros(len(rewards), dtype=np.float64)
+    sparse[traj_starts + traj_lengths - 1] = totals
+    return sparse
+
+
+def sparse_success_rewards(successes: np.ndarray, traj_starts: np.ndarray, traj_lengths: np.ndarray, n: int) -> np.ndarray:
+    """Robomimic's sparse rewards: 1 on the last step of a successful trajectory, else 0."""
+    sparse = np.zeros(n, dtype=np.float64)
+    sparse[(traj_starts + traj_lengths - 1)[successes]] = 1.0
+    return sparse
+
+
+def _d4rl_env_id(path: Path, env: str | None, f: h5py.File) -> str:
+    """gymnasium id for a D4RL-layout file: the override, else the family the file name starts with."""
+    choice = env or path.stem
+    for family, (gym_name, _, _) in D4RL_ENVS.items():
+        if choice.lower() == family or choice.lower().startswith(family + "_") or choice.lower().startswith(family + "-"):
+            return f"{gym_name}-{D4RL_ENV_VERSION}"
+        if env and re.fullmatch(f"{gym_name}-v[0-9]+", env):
+            return env
+    if env is None and "env" in f.attrs:
+        return _d4rl_env_id(path, str(f.attrs["env"]), f)
+    families = ", ".join(D4RL_ENVS)
+    raise DatasetError(
+        f"cannot tell the env of {path}: pass --env ({families}, or a gymnasium id like Hopper-v5)"
+    )
+
+
+def _check_finite(path: Path, **arrays: np.ndarray) -> None:
+    for key, array in arrays.items():
+        if not np.isfinite(array).all():
+            bad = int(np.argwhere(~np.isfinite(array))[0][0])
+            raise DatasetError(f"{path}: {key} holds NaN or inf (first at row {bad}); the file is unusable")
+
+
+def load_d4rl(path: Path, name: str, env: str | None = None) -> OfflineDataset:
+    """Parse a D4RL-layout file: trajectories end at `terminals` OR `timeouts`; rewards sparsified."""
+    with h5py.File(path, "r") as f:
+        env_id = _d4rl_env_id(path, env, f)
+        arrays = {k: f[k][()] for k in D4RL_KEYS}
+    obs = arrays["observations"].astype(np.float32, copy=False)
+    actions = arrays["actions"].astype(np.float32, copy=False)
+    next_obs = arrays["next_observations"].astype(np.float32, copy=False)
+    _check_finite(path, observations=obs, actions=actions, next_observations=next_obs, rewards=arrays["rewards"])
+    terminals = arrays["terminals"].astype(bool)
+    starts, lengths = trajectory_bounds(terminals | arrays["timeouts"].astype(bool))
+    rewards = sparsify(arrays["rewards"], starts, lengths)
+    return OfflineDataset(
+        name=name, benchmark="d4rl", env_id=env_id, observations=obs, actions=actions,
+        next_observations=next_obs, rewards=rewards, terminals=terminals, traj_starts=starts,
+        traj_lengths=lengths, traj_returns=rewards[starts + lengths - 1].copy(),
+    )
+
+
+def load_robomimic(path: Path, name: str) -> OfflineDataset:
+    """Parse a robomimic-layout file: one trajectory per demo, obs = ROBOMIMIC_OBS_KEYS concatenated.
+
+    A demo is successful if any of its rewards is > 0 (the reward may drop back to 0 after success).
+    """
+    with h5py.File(path, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        demos = sorted(f["data"].keys(), key=_demo_index)
+        parts = {k: [] for k in ("obs", "next_obs", "actions", "rewards", "dones")}
+        for demo in demos:
+            group = f["data"][demo]
+            for k in ("obs", "next_obs"):
+                parts[k].append(np.concatenate([group[k][o][()].astype(np.float32) for o in ROBOMIMIC_OBS_KEYS], axis=1))
+            for k in ("actions", "rewards", "dones"):
+                parts[k].append(group[k][()])
+    lengths = np.array([len(a) for a in parts["actions"]], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    obs, next_obs = np.concatenate(parts["obs"]), np.concatenate(parts["next_obs"])
+    actions = np.concatenate(parts["actions"]).astype(np.float32)
+    _check_finite(path, observations=obs, actions=actions, next_observations=next_obs)
+    successes = np.array([(r > 0).any() for r in parts["rewards"]])
+    rewards = sparse_success_rewards(successes, starts, lengths, len(obs))
+    return OfflineDataset(
+        name=name, benchmark="robomimic", env_id=env_args["env_name"], observations=obs, actions=actions,
+        next_observations=next_obs, rewards=rewards, terminals=np.concatenate(parts["dones"]).astype(bool),
+        traj_starts=starts, traj_lengths=lengths, traj_returns=successes.astype(np.float64), env_args=env_args,
+    )
+
+
+def load_dataset(name_or_path: str, env: str | None = None) -> OfflineDataset:
+    """Sparse-reward trajectories for a registered dataset name or a local .hdf5 file.
+
+    `env` names the env of a local D4RL-layout file whose name does not start with its family.
+    """
+    looks_like_path = name_or_path.endswith((".hdf5", ".h5")) or os.sep in name_or_path
+    if looks_like_path:
+        path = Path(name_or_path).expanduser()
+        if not path.is_file():
+            raise DatasetError(f"no such file: {path}")
+        name = path.stem
+    else:
+        name = canonical_name(name_or_path)
+        path = fetch(name)
+    layout = detect_layout(path)
+    if layout == "d4rl":
+        return load_d4rl(path, name, env)
+    return load_robomimic(path, name)
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation envs
+# ---------------------------------------------------------------------------------------------
+
+
+def make_d4rl_env(env_id: str, obs_dim: int | None = None) -> gym.Env:
+    """gymnasium MuJoCo env (dense reward) with D4RL's 1000-step limit."""
+    env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS)
+    if obs_dim is not None and env.observation_space.shape[0] != obs_dim:
+        raise DatasetError(
+            f"{env_id} observations have {env.observation_space.shape[0]} dims but the data has {obs_dim}: pass the right --env"
+        )
+    return env
+
+
+class RobosuiteEnv(gym.Env):
+    """A robosuite task as a gymnasium env with robomimic's flat low-dim observation.
+
+    Reward is sparse (1 on a success state, else 0), `terminated` when the task succeeds,
+    `truncated` at `horizon` steps, and `info["success"]`.
+    """
+
+    def __init__(self, env_args: dict, horizon: int = ROBOMIMIC_HORIZON):
+        try:
+            import robosuite
+            from robosuite.controllers.composite.composite_controller_factory import (
+                refactor_composite_controller_config,
+            )
+        except ImportError:
+            raise DatasetError("robomimic datasets need robosuite: pip install robosuite==1.5.2") from None
+        kwargs = dict(env_args["env_kwargs"])
+        robots = kwargs["robots"] if isinstance(kwargs["robots"], list) else [kwargs["robots"]]
+        # robomimic files made with robosuite <= 1.4 carry a per-arm controller config
+        kwargs["controller_configs"] = refactor_composite_controller_config(
+            kwargs["controller_configs"], robots[0], ["right"]
+        )
+        kwargs.update(
+            has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
+            use_object_obs=True, ignore_done=True, reward_shaping=False, horizon=horizon,
+        )
+        for key in ("camera_names", "camera_heights", "camera_widths", "camera_depths", "render_gpu_device_id"):
+            kwargs.pop(key, None)
+        self.env = robosuite.make(env_args["env_name"], **kwargs)
+        self.horizon = horizon
+        low, high = self.env.action_spec
+        self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32))
+        obs_dim = len(self._flatten(self.env.reset()))
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.t = 0
+
+    @staticmethod
+    def _flatten(obs: dict) -> np.ndarray:
+        keys = [k if k != "object" else "object-state" for k in ROBOMIMIC_OBS_KEYS]
+        return np.concatenate([obs[k] for k in keys]).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            # robosuite draws the initial state from env.rng, which its samplers hold by reference
+            rng = np.random.default_rng(seed)
+            self.env.rng = rng
+            samplers = [getattr(self.env, "placement_initializer", None)]
+            while samplers:
+                sampler = samplers.pop()
+                if sampler is not None:
+                    sampler.rng = rng
+                    samplers += list(getattr(sampler, "samplers", {}).values())
+        self.t = 0
+        return self._flatten(self.env.reset()), {"success": False}
+
+    def step(self, action):
+        obs, _, _, _ = self.env.step(np.asarray(action, dtype=np.float64))
+        self.t += 1
+        success = bool(self.env._check_success())
+        return self._flatten(obs), float(success), success, self.t >= self.horizon, {"success": success}
+
+
+def _relative_position_layout(eef_pos: np.ndarray, obj: np.ndarray, tol: float = 1e-3) -> set:
+    """Which 3-slices of `object` equal +-(another 3-slice - eef_pos): a fingerprint of the layout.
+
+    robosuite 1.4 and 1.5 order the object observation differently and flip the sign of the
+    object-to-gripper vectors; data from one and an env from the other share dims but not this.
+    """
+    found = set()
+    for i in range(obj.shape[1] - 2):
+        for j in range(obj.shape[1] - 2):
+            if i == j:
+                continue
+            rel = obj[:, j : j + 3] - eef_pos
+            for sign in (1, -1):
+                if np.abs(obj[:, i : i + 3] - sign * rel).max() < tol:
+                    found.add((i, j, sign))
+    return found
+
+
+def make_robomimic_env(env_args: dict, observations: np.ndarray | None = None) -> RobosuiteEnv:
+    """robosuite env from a robomimic file's env_args; with the data's observations, check it matches."""
+    env = RobosuiteEnv(env_args)
+    if observations is None:
+        return env
+    if env.observation_space.shape[0] != observations.shape[1]:
+        raise DatasetError(
+            f"robosuite {env_args['env_name']} observations have {env.observation_space.shape[0]} dims, the data "
+            f"{observations.shape[1]}: the file does not match this robosuite version"
+        )
+    rows = [env.reset(seed=0)[0]]
+    for _ in range(5):
+        rows.append(env.step(env.action_space.sample())[0])
+    env_obs, data_obs = np.stack(rows), observations[:: max(1, len(observations) // 500)]
+    if _relative_position_layout(env_obs[:, :3], env_obs[:, 9:]) != _relative_position_layout(data_obs[:, :3], data_obs[:, 9:]):
+        raise DatasetError(
+            f"the 'object' observation of the data is laid out differently from robosuite {env_args['env_name']}'s "
+            "(robosuite 1.4 vs 1.5 data?): use a file made with robosuite 1.5"
+        )
+    return env
+
+
+class BatchedEnvs:
+    """N evaluation envs stepped together; after `reset(seeds)`, env i plays one episode seeded seeds[i].
+
+    An env whose episode has ended is not stepped again: its observation is repeated and its
+    reward is 0, so the caller can act for all envs in one forward pass until `done.all()`.
+    """
+
+    def __init__(self, envs: list[gym.Env]):
+        self.envs = envs
+        self.num_envs = len(envs)
+
+    def reset(self, seeds: list[int]) -> np.ndarray:
+        """Start len(seeds) <= num_envs episodes; returns their first observations (n, obs_dim)."""
+        self.active = self.envs[: len(seeds)]
+        self.obs = np.stack([env.reset(seed=s)[0] for env, s in zip(self.active, seeds)])
+        self.done = np.zeros(len(seeds), dtype=bool)
+        self.returns = np.zeros(len(seeds))  # the env's own reward: dense on D4RL, success on robomimic
+        self.successes = np.zeros(len(seeds), dtype=bool)
+        return self.obs
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step every unfinished env; returns (obs (n, obs_dim), reward (n,), done (n,))."""
+        rewards = np.zeros(len(self.active))
+        for i in np.flatnonzero(~self.done):
+            obs, reward, terminated, truncated, info = self.active[i].step(actions[i])
+            self.obs[i], rewards[i] = obs, reward
+            self.done[i] = terminated or truncated
+            self.successes[i] |= bool(info.get("success", False))
+        self.returns += rewards
+        return self.obs, rewards, self.done.copy()
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Score
+# ---------------------------------------------------------------------------------------------
+
+
+def normalized_score(env_id: str, returns: np.ndarray) -> np.ndarray:
+    """D4RL normalized score x100 of dense returns: 0 = random policy, 100 = expert."""
+    family = env_id.split("-")[0].lower()
+    _, random_return, expert_return = D4RL_ENVS[family]
+    return 100.0 * (np.asarray(returns, dtype=np.float64) - random_return) / (expert_return - random_return)
