@@ -19,6 +19,7 @@ import re
 import socket
 import urllib.error
 import urllib.request
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -402,7 +403,9 @@ def load_dataset(name_or_path: str, env: str | None = None) -> OfflineDataset:
 
 def make_d4rl_env(env_id: str, obs_dim: int | None = None) -> gym.Env:
     """gymnasium MuJoCo env (dense reward) with D4RL's 1000-step limit."""
-    env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS)
+    with warnings.catch_warnings():  # v4 is chosen on purpose (see D4RL_ENV_VERSION)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS)
     if obs_dim is not None and env.observation_space.shape[0] != obs_dim:
         raise DatasetError(
             f"{env_id} observations have {env.observation_space.shape[0]} dims but the data has {obs_dim}: pass the right --env"
@@ -524,9 +527,9 @@ class BatchedEnvs:
         self.num_envs = len(envs)
 
     def reset(self, seeds: list[int]) -> np.ndarray:
-        """Start len(seeds) <= num_envs episodes; returns their first observations (n, obs_dim)."""
+        """Start len(seeds) <= num_envs episodes; returns their first observations (n, obs_dim) float32."""
         self.active = self.envs[: len(seeds)]
-        self.obs = np.stack([env.reset(seed=s)[0] for env, s in zip(self.active, seeds)])
+        self.obs = np.stack([env.reset(seed=s)[0] for env, s in zip(self.active, seeds)]).astype(np.float32)
         self.done = np.zeros(len(seeds), dtype=bool)
         self.returns = np.zeros(len(seeds))  # the env's own reward: dense on D4RL, success on robomimic
         self.successes = np.zeros(len(seeds), dtype=bool)

@@ -1,0 +1,272 @@
+"""Filtered Behaviour Cloning (FBC): keep only the best trajectories, then the same BC as bc.py.
+
+Omori, Dong & Ross, "Should We Ever Prefer Decision Transformer for Offline RL?", section 3:
+sparse robomimic keeps the successful trajectories; sparsified D4RL keeps those whose final
+return is in the top `top_percent`% of final returns.
+"""
+
+import csv
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from tqdm import tqdm
+
+import common
+
+
+@dataclass
+class Args:
+    dataset: str = "hopper-medium-replay"
+    """registered dataset name (see README) or a path to a local .hdf5 file"""
+    top_percent: float = 10.0
+    """D4RL: keep the trajectories whose final return is in this top percentage"""
+    env: Optional[str] = None
+    """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
+    seed: int = 0
+    """seed of the network init, the batches and the evaluation episodes"""
+    device: str = "cuda" if torch.cuda.is_available() else "cpu"
+    """torch device"""
+    epochs: int = 100
+    """training epochs"""
+    steps_per_epoch: int = 1000
+    """gradient steps per epoch"""
+    batch_size: int = 100
+    """transitions per gradient step"""
+    learning_rate: float = 1e-4
+    """Adam learning rate"""
+    weight_decay: float = 1e-4
+    """Adam L2 weight decay"""
+    lr_decay_factor: float = 0.1
+    """learning rate multiplier applied at each epoch in `lr_decay_epochs`"""
+    lr_decay_epochs: tuple[int, ...] = ()
+    """epochs at which the learning rate is multiplied by `lr_decay_factor` (none: constant)"""
+    grad_clip: float = 0.25
+    """max gradient norm"""
+    hidden_dim: int = 512
+    """units per hidden layer"""
+    num_layers: int = 2
+    """hidden layers"""
+    normalize_states: Optional[bool] = None
+    """standardize states with the dataset mean/std (default: on for D4RL, off for robomimic)"""
+    eval_every: int = 10
+    """evaluate every this many epochs (and always after the last)"""
+    eval_episodes: int = 50
+    """episodes per evaluation during training"""
+    final_eval_episodes: int = 100
+    """episodes of the evaluation after the last epoch"""
+    eval_envs: int = 50
+    """envs stepping together during evaluation; more episodes run in further rounds"""
+    run_dir: Optional[str] = None
+    """output folder (default: runs/<algo>__<dataset>__s<seed>)"""
+    resume: bool = False
+    """continue the run in `run_dir` from its last checkpoint"""
+    track: bool = False
+    """log to Weights & Biases (WANDB_MODE is respected)"""
+    wandb_project: str = "sparse-dt-vs-fbc"
+    """wandb project name"""
+
+
+def keep_best_trajectories(data, top_percent):
+    """Boolean mask over trajectories: the successful ones (robomimic), or those whose final return
+    is at least the k-th largest, k = ceil(top_percent% of the trajectories) >= 1 (D4RL; ties kept)."""
+    if data.benchmark == "robomimic":
+        if not (data.traj_returns > 0).any():
+            raise common.DatasetError(f"{data.name} has no successful trajectory to keep")
+        return data.traj_returns > 0
+    if not 0 < top_percent <= 100:
+        raise common.DatasetError(f"--top-percent must be in (0, 100], got {top_percent}")
+    k = max(1, int(np.ceil(data.num_trajectories * top_percent / 100)))
+    threshold = np.sort(data.traj_returns)[::-1][k - 1]
+    return data.traj_returns >= threshold
+
+
+class Actor(nn.Module):
+    """MLP policy: (normalized) state -> action squashed into the action box."""
+
+    def __init__(self, obs_dim, act_dim, hidden_dim, num_layers, obs_mean, obs_std, act_low, act_high):
+        super().__init__()
+        layers, width = [], obs_dim
+        for _ in range(num_layers):
+            layers += [nn.Linear(width, hidden_dim), nn.ReLU()]
+            width = hidden_dim
+        self.net = nn.Sequential(*layers, nn.Linear(width, act_dim))
+        self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
+        self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
+        self.register_buffer("act_scale", torch.as_tensor((act_high - act_low) / 2, dtype=torch.float32))
+        self.register_buffer("act_bias", torch.as_tensor((act_high + act_low) / 2, dtype=torch.float32))
+
+    def forward(self, obs):  # (B, obs_dim) -> (B, act_dim)
+        return torch.tanh(self.net((obs - self.obs_mean) / self.obs_std)) * self.act_scale + self.act_bias
+
+
+@torch.no_grad()
+def evaluate(actor, envs, data, num_episodes, seed, device):
+    """Play episodes seeded seed, seed+1, ... (the first `num_episodes` started, in rounds of
+    envs.num_envs); returns each episode's env return and score."""
+    actor.eval()
+    returns, scores = [], []
+    for first in range(0, num_episodes, envs.num_envs):
+        seeds = list(range(seed + first, seed + min(first + envs.num_envs, num_episodes)))
+        obs, done = envs.reset(seeds), np.zeros(len(seeds), dtype=bool)
+        while not done.all():
+            action = actor(torch.as_tensor(obs, device=device)).cpu().numpy()
+            obs, _, done = envs.step(action)
+        returns.append(envs.returns.copy())
+        scores.append(data.score(envs.returns, envs.successes))
+    actor.train()
+    return np.concatenate(returns), np.concatenate(scores)
+
+
+def save_atomic(path: Path, write) -> None:
+    """Write through a temporary file and rename, so a kill never leaves half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def main(args: Args):
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    device = torch.device(args.device)
+
+    # Data: sparse-reward trajectories (common.py) -> tensors on the device
+    data = common.load_dataset(args.dataset, env=args.env)
+    algo = Path(__file__).stem
+    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}__s{args.seed}")
+    checkpoint_path = run_dir / "checkpoint.pt"
+    if (run_dir / "summary.json").exists() and args.resume:
+        print(f"{run_dir} is finished already (summary.json exists)")
+        return json.loads((run_dir / "summary.json").read_text())
+    if checkpoint_path.exists() and not args.resume:
+        sys.exit(f"error: {run_dir} holds a run already: pass --resume to continue it, or delete the folder")
+    normalize = args.normalize_states if args.normalize_states is not None else data.benchmark == "d4rl"
+    obs_mean = data.observations.mean(0) if normalize else np.zeros(data.obs_dim)
+    obs_std = data.observations.std(0) + 1e-3 if normalize else np.ones(data.obs_dim)
+    print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
+    data = data.select(keep_best_trajectories(data, args.top_percent))
+    print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")
+    observations = torch.as_tensor(data.observations, device=device)
+    actions = torch.as_tensor(data.actions, device=device)
+
+    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)))
+    act_space = envs.envs[0].action_space
+    actor = Actor(
+        data.obs_dim, data.act_dim, args.hidden_dim, args.num_layers, obs_mean, obs_std, act_space.low, act_space.high
+    ).to(device)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(args.lr_decay_epochs), args.lr_decay_factor)
+    generator = torch.Generator(device=device).manual_seed(args.seed)
+    params = sum(p.numel() for p in actor.parameters())
+
+    # State of the run: everything a resumed run needs to continue exactly
+    start_epoch, evals, clock = 0, [], {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
+    wandb_id = None
+    if args.resume and checkpoint_path.exists():
+        ckpt = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        actor.load_state_dict(ckpt["actor"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        generator.set_state(ckpt["generator"].cpu())
+        start_epoch, evals, clock, wandb_id = ckpt["epoch"], ckpt["evals"], ckpt["clock"], ckpt["wandb_id"]
+        print(f"resuming {run_dir} after epoch {start_epoch}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
+              "num_transitions": len(data.observations), "normalize_states": normalize}
+    save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
+    if args.track:
+        import wandb
+
+        wandb_id = wandb_id or wandb.util.generate_id()
+        wandb.init(project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir)
+
+    started, wall_before = time.perf_counter(), clock["wall_s"]
+
+    def wall_s():  # seconds of training and evaluation, summed over resumed sessions
+        return wall_before + time.perf_counter() - started
+
+    def log_eval(epoch, num_episodes):
+        t0 = time.perf_counter()
+        returns, scores = evaluate(actor, envs, data, num_episodes, seed=10_000 * args.seed, device=device)
+        clock["eval_s"] += time.perf_counter() - t0
+        row = {"epoch": epoch, "step": epoch * args.steps_per_epoch, "wall_s": round(wall_s(), 3),
+               "return_mean": returns.mean(), "return_std": returns.std(), "score": scores.mean()}
+        evals.append(row)
+        if args.track:
+            wandb.log({"charts/score": row["score"], "charts/return_mean": row["return_mean"]}, step=row["step"])
+        return row
+
+    def write_evals(path):
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["epoch", "step", "wall_s", "return_mean", "return_std", "score"])
+            writer.writeheader()
+            writer.writerows(evals)
+
+    # Training loop
+    bar = tqdm(total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}")
+    for epoch in range(start_epoch + 1, args.epochs + 1):
+        epoch_start = time.perf_counter()
+        losses = torch.empty(args.steps_per_epoch, device=device)
+        for step in range(args.steps_per_epoch):
+            idx = torch.randint(len(observations), (args.batch_size,), device=device, generator=generator)
+            loss = F.mse_loss(actor(observations[idx]), actions[idx])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(actor.parameters(), args.grad_clip)
+            optimizer.step()
+            losses[step] = loss.detach()
+        scheduler.step()
+        bad = torch.nonzero(~torch.isfinite(losses))
+        if len(bad):  # checked once per epoch so the GPU is not synchronized every step
+            bad_step = (epoch - 1) * args.steps_per_epoch + int(bad[0]) + 1
+            kept = f"the last good checkpoint is {checkpoint_path}" if checkpoint_path.exists() else "no checkpoint was written yet"
+            sys.exit(f"error: the loss became {losses[bad[0]].item()} at gradient step {bad_step}; {kept}")
+        clock["train_s"] += time.perf_counter() - epoch_start
+        bar.update(args.steps_per_epoch)
+        bar.set_postfix(loss=f"{losses.mean().item():.4f}")
+        if args.track:
+            wandb.log({"losses/bc_loss": losses.mean().item(), "charts/learning_rate": scheduler.get_last_lr()[0],
+                       "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"]}, step=epoch * args.steps_per_epoch)
+
+        if epoch % args.eval_every == 0 or epoch == args.epochs:
+            row = log_eval(epoch, args.final_eval_episodes if epoch == args.epochs else args.eval_episodes)
+            clock["wall_s"] = wall_s()
+            bar.write(f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}")
+            save_atomic(run_dir / "evals.csv", write_evals)
+            ckpt = {"actor": actor.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                    "generator": generator.get_state(), "epoch": epoch, "evals": evals, "clock": clock, "wandb_id": wandb_id}
+            save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
+    bar.close()
+    envs.close()
+
+    summary = {
+        "algo": algo, "dataset": data.name, "seed": args.seed,
+        "best_score": max(r["score"] for r in evals), "final_score": evals[-1]["score"],
+        "final_return_mean": evals[-1]["return_mean"], "params": params,
+        "train_seconds": clock["train_s"], "eval_seconds": clock["eval_s"],
+        "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(clock["train_s"], 1e-9),
+        "num_trajectories": data.num_trajectories, "num_transitions": len(data.observations),
+    }
+    save_atomic(run_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    if args.track:
+        wandb.summary.update(summary)
+        wandb.finish()
+    print(f"best score {summary['best_score']:.3f}, final score {summary['final_score']:.3f} -> {run_dir}")
+    return summary
+
+
+if __name__ == "__main__":
+    cli_args = tyro.cli(Args)
+    try:
+        main(cli_args)
+    except common.DatasetError as err:
+        sys.exit(f"error: {err}")
