@@ -1,0 +1,192 @@
+"""bc.py and fbc.py end to end in the real simulators, the filter, resume, determinism, NaN guard."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import bc
+import common
+import fbc
+from fixtures import d4rl_arrays, write_d4rl
+
+ROOT = Path(__file__).resolve().parents[1]
+EVAL_COLUMNS = ["epoch", "step", "wall_s", "return_mean", "return_std", "score"]
+SUMMARY_KEYS = {"best_score", "final_score", "params", "train_seconds", "eval_seconds", "grad_steps_per_s"}
+
+
+def tiny(module, dataset, run_dir, **overrides):
+    """Args of a run small enough for a test."""
+    fields = dict(dataset=str(dataset), run_dir=str(run_dir), device="cpu", epochs=2, steps_per_epoch=5,
+                  batch_size=16, hidden_dim=32, eval_every=1, eval_episodes=2, final_eval_episodes=3, eval_envs=2)
+    fields.update(overrides)
+    return module.Args(**fields)
+
+
+def read_evals(run_dir):
+    with open(Path(run_dir) / "evals.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and list(rows[0]) == EVAL_COLUMNS
+    return rows
+
+
+def numbers(rows):
+    """evals.csv without the wall-clock column."""
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+@pytest.mark.parametrize("module", [bc, fbc])
+def test_d4rl_end_to_end_in_hopper(module, d4rl_file, tmp_path):
+    summary = module.main(tiny(module, d4rl_file, tmp_path / "run"))
+    rows = read_evals(tmp_path / "run")
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    assert [int(r["step"]) for r in rows] == [5, 10]
+    on_disk = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(on_disk) and on_disk == summary
+    assert summary["final_score"] == pytest.approx(float(rows[-1]["score"]))
+    assert summary["best_score"] == pytest.approx(max(float(r["score"]) for r in rows))
+    # the score is Hopper's normalized dense return
+    assert float(rows[-1]["score"]) == pytest.approx(common.normalized_score("Hopper-v4", float(rows[-1]["return_mean"])))
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["algo"] == module.__name__ and config["normalize_states"] is True
+    assert (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+@pytest.mark.parametrize("module", [bc, fbc])
+def test_robomimic_end_to_end_in_lift(module, robomimic_file, tmp_path):
+    summary = module.main(tiny(module, robomimic_file, tmp_path / "run", epochs=1, final_eval_episodes=1, eval_envs=1))
+    rows = read_evals(tmp_path / "run")
+    assert len(rows) == 1 and float(rows[0]["score"]) in (0.0, 1.0)  # success rate of one episode
+    expected = int((common.load_dataset(str(robomimic_file)).traj_returns > 0).sum()) if module is fbc else 6
+    assert summary["num_trajectories"] == expected
+
+
+def dataset_with_returns(returns, benchmark="d4rl"):
+    lengths = np.full(len(returns), 3)
+    starts = np.arange(len(returns)) * 3
+    n = 3 * len(returns)
+    return common.OfflineDataset(
+        name="hand", benchmark=benchmark, env_id="Hopper-v4", observations=np.arange(n, dtype=np.float32)[:, None],
+        actions=np.zeros((n, 1), np.float32), next_observations=np.zeros((n, 1), np.float32),
+        rewards=np.zeros(n), terminals=np.zeros(n, bool), traj_starts=starts, traj_lengths=lengths,
+        traj_returns=np.asarray(returns, dtype=np.float64),
+    )
+
+
+def test_filter_keeps_top_ten_percent():
+    returns = np.arange(20.0)[::-1]  # 20 trajectories: top 10% = the 2 best (19 and 18)
+    keep = fbc.keep_best_trajectories(dataset_with_returns(returns), 10)
+    assert keep.tolist() == [True, True] + [False] * 18
+    kept = dataset_with_returns(returns).select(keep)
+    assert kept.observations[:, 0].tolist() == [0, 1, 2, 3, 4, 5]  # rows of the first two trajectories
+
+
+def test_filter_keeps_ties_at_the_threshold():
+    returns = [5.0, 9.0, 7.0, 9.0, 1.0, 2.0, 3.0, 4.0, 6.0, 0.0, 9.0, 8.0]  # k = ceil(1.2) = 2, but three 9s
+    keep = fbc.keep_best_trajectories(dataset_with_returns(returns), 10)
+    assert np.flatnonzero(keep).tolist() == [1, 3, 10]
+
+
+def test_filter_keeps_at_least_one_of_few_trajectories():
+    keep = fbc.keep_best_trajectories(dataset_with_returns([3.0, 8.0, 1.0]), 10)
+    assert keep.tolist() == [False, True, False]
+
+
+def test_filter_keeps_successes_and_rejects_none():
+    keep = fbc.keep_best_trajectories(dataset_with_returns([0.0, 1.0, 1.0, 0.0], "robomimic"), 10)
+    assert keep.tolist() == [False, True, True, False]
+    with pytest.raises(common.DatasetError, match="no successful trajectory"):
+        fbc.keep_best_trajectories(dataset_with_returns([0.0, 0.0], "robomimic"), 10)
+    with pytest.raises(common.DatasetError, match="top-percent"):
+        fbc.keep_best_trajectories(dataset_with_returns([1.0, 2.0]), 0)
+
+
+def test_fbc_prints_what_it_kept(d4rl_file, tmp_path, capsys):
+    fbc.main(tiny(fbc, d4rl_file, tmp_path / "run", epochs=1))
+    data = common.load_dataset(str(d4rl_file))
+    keep = fbc.keep_best_trajectories(data, 10)
+    assert f"kept {keep.sum()} trajectories, {data.traj_lengths[keep].sum()} transitions" in capsys.readouterr().out
+
+
+def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        bc.main(tiny(bc, d4rl_file, tmp_path / name, seed=seed))
+    a, b, c = (numbers(read_evals(tmp_path / n)) for n in "abc")
+    assert a == b
+    assert a != c
+    weights = [torch.load(tmp_path / n / "checkpoint.pt", weights_only=False)["actor"] for n in "ab"]
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+
+
+def test_resume_after_kill_equals_uninterrupted(d4rl_file, tmp_path):
+    common_args = ["--dataset", str(d4rl_file), "--device", "cpu", "--epochs", "8", "--steps-per-epoch", "150",
+                   "--eval-every", "1", "--eval-episodes", "2", "--final-eval-episodes", "2", "--eval-envs", "2"]
+    script = [sys.executable, str(ROOT / "algos" / "bc.py")]
+    subprocess.run(script + common_args + ["--run-dir", str(tmp_path / "full")], check=True, capture_output=True)
+
+    run = tmp_path / "killed"
+    proc = subprocess.Popen(script + common_args + ["--run-dir", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not ((run / "evals.csv").exists() and len(read_evals(run)) >= 2) and time.time() < deadline:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL
+    assert not (run / "summary.json").exists()
+    done_before_kill = len(read_evals(run))
+    assert done_before_kill < 8
+
+    resumed = subprocess.run(script + common_args + ["--run-dir", str(run), "--resume"], capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming" in resumed.stdout
+    assert numbers(read_evals(run)) == numbers(read_evals(tmp_path / "full"))
+    full, again = (json.loads((d / "summary.json").read_text()) for d in (tmp_path / "full", run))
+    assert (full["best_score"], full["final_score"]) == (again["best_score"], again["final_score"])
+
+
+def test_existing_run_needs_resume(d4rl_file, tmp_path):
+    bc.main(tiny(bc, d4rl_file, tmp_path / "run", epochs=1))
+    with pytest.raises(SystemExit, match="--resume"):
+        bc.main(tiny(bc, d4rl_file, tmp_path / "run", epochs=1))
+
+
+def test_nan_loss_stops_with_the_step_and_keeps_last_checkpoint(tmp_path):
+    arrays = d4rl_arrays([50] * 40, ["timeout"] * 40, seed=3)
+    arrays["actions"][[234, 700, 1234, 1500, 1900]] = 3e38  # finite, but the squared error overflows to inf
+    path = write_d4rl(tmp_path / "hopper_overflow.hdf5", **arrays)
+    with pytest.raises(SystemExit) as exit_info:
+        bc.main(tiny(bc, path, tmp_path / "run", epochs=200, steps_per_epoch=1, eval_episodes=1, eval_envs=1))
+    message = str(exit_info.value)
+    assert "loss became inf at gradient step" in message and "last good checkpoint" in message
+    bad_step = int(message.split("gradient step ")[1].split(";")[0])
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert 0 < ckpt["epoch"] < bad_step  # the checkpoint is from before the bad step
+    assert all(torch.isfinite(v).all() for v in ckpt["actor"].values())
+    assert not (tmp_path / "run" / "summary.json").exists()
+
+
+@pytest.mark.parametrize("dataset, expected", [
+    ("nope", "unknown dataset 'nope'"),
+    ("/no/such/file.hdf5", "no such file"),
+])
+def test_script_bad_input_is_one_line(dataset, expected, tmp_path):
+    result = subprocess.run([sys.executable, str(ROOT / "algos" / "fbc.py"), "--dataset", dataset,
+                             "--run-dir", str(tmp_path / "run")], capture_output=True, text=True)
+    assert result.returncode == 1
+    assert result.stderr.strip().count("\n") == 0 and result.stderr.startswith("error: ") and expected in result.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_track_logs_to_wandb_offline(d4rl_file, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    bc.main(tiny(bc, d4rl_file, tmp_path / "run", epochs=1, track=True))
+    runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
