@@ -122,9 +122,13 @@ def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float 
 
     with response:
         if response.status == 206:
+            resumed_at = re.match(r"bytes (\d+)-", response.headers.get("Content-Range", ""))
+            if not resumed_at or int(resumed_at.group(1)) != have:
+                part.unlink()
+                raise DatasetError(f"{url} answered a range other than the one asked for; run again to start over")
             total = have + int(response.headers.get("Content-Length", 0))
             mode = "ab"
-        else:  # the server sent the whole file
+        else:  # the server ignored the Range request and sent the whole file
             have, mode = 0, "wb"
             total = int(response.headers.get("Content-Length", 0))
         try:
@@ -209,7 +213,7 @@ class OfflineDataset:
             next_observations=self.next_observations[rows],
             rewards=self.rewards[rows],
             terminals=self.terminals[rows],
-            traj_starts=np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64),
+            traj_starts=np.concatenate([[0], np.cumsum(lengths)])[:-1].astype(np.int64),  # [] if none kept
             traj_lengths=lengths,
             traj_returns=self.traj_returns[keep],
         )
@@ -250,6 +254,8 @@ def detect_layout(path: Path) -> str:
             lengths = {k: len(f[k]) for k in D4RL_KEYS}
             if len(set(lengths.values())) != 1:
                 raise DatasetError(f"{path} has arrays of different lengths: {lengths}")
+            if not lengths["observations"]:
+                raise DatasetError(f"{path} holds no transitions")
             return "d4rl"
     raise DatasetError(
         f"{path} has neither the D4RL layout ({', '.join(D4RL_KEYS)}) nor the robomimic one (data/demo_N)"
@@ -309,10 +315,10 @@ def _d4rl_env_id(path: Path, env: str | None, f: h5py.File) -> str:
     """gymnasium id for a D4RL-layout file: the override, else the family the file name starts with."""
     choice = env or path.stem
     for family, (gym_name, _, _) in D4RL_ENVS.items():
+        if env and re.fullmatch(f"{gym_name}-v[0-9]+", env):  # an explicit gymnasium id, kept as given
+            return env
         if choice.lower() == family or choice.lower().startswith(family + "_") or choice.lower().startswith(family + "-"):
             return f"{gym_name}-{D4RL_ENV_VERSION}"
-        if env and re.fullmatch(f"{gym_name}-v[0-9]+", env):
-            return env
     if env is None and "env" in f.attrs:
         return _d4rl_env_id(path, str(f.attrs["env"]), f)
     families = ", ".join(D4RL_ENVS)
@@ -366,7 +372,8 @@ def load_robomimic(path: Path, name: str) -> OfflineDataset:
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     obs, next_obs = np.concatenate(parts["obs"]), np.concatenate(parts["next_obs"])
     actions = np.concatenate(parts["actions"]).astype(np.float32)
-    _check_finite(path, observations=obs, actions=actions, next_observations=next_obs)
+    _check_finite(path, observations=obs, actions=actions, next_observations=next_obs,
+                  rewards=np.concatenate(parts["rewards"]))
     successes = np.array([(r > 0).any() for r in parts["rewards"]])
     rewards = sparse_success_rewards(successes, starts, lengths, len(obs))
     return OfflineDataset(
@@ -434,6 +441,8 @@ class RobosuiteEnv(gym.Env):
         kwargs["controller_configs"] = refactor_composite_controller_config(
             kwargs["controller_configs"], robots[0], ["right"]
         )
+        # hard_reset stays on (robosuite's default): reloading the model at each reset is slower,
+        # but a soft reset leaks state between episodes, and same seed must mean same episode
         kwargs.update(
             has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
             use_object_obs=True, ignore_done=True, reward_shaping=False, horizon=horizon,

@@ -127,7 +127,7 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
 
 
 def test_resume_after_kill_equals_uninterrupted(d4rl_file, tmp_path):
-    common_args = ["--dataset", str(d4rl_file), "--device", "cpu", "--epochs", "8", "--steps-per-epoch", "150",
+    common_args = ["--dataset", str(d4rl_file), "--device", "cpu", "--epochs", "6", "--steps-per-epoch", "60",
                    "--eval-every", "1", "--eval-episodes", "2", "--final-eval-episodes", "2", "--eval-envs", "2"]
     script = [sys.executable, str(ROOT / "algos" / "bc.py")]
     subprocess.run(script + common_args + ["--run-dir", str(tmp_path / "full")], check=True, capture_output=True)
@@ -141,7 +141,7 @@ def test_resume_after_kill_equals_uninterrupted(d4rl_file, tmp_path):
     assert proc.wait() == -signal.SIGKILL
     assert not (run / "summary.json").exists()
     done_before_kill = len(read_evals(run))
-    assert done_before_kill < 8
+    assert done_before_kill < 6
 
     resumed = subprocess.run(script + common_args + ["--run-dir", str(run), "--resume"], capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr

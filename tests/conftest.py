@@ -1,0 +1,153 @@
+"""Shared fixtures: tiny real datasets in both layouts, and a local HTTP file server.
+
+- `d4rl_file`: Path of `hopper_tiny.hdf5`, D4RL layout, stepped in gymnasium Hopper-v4
+  (17 trajectories ending in terminals or timeouts, then a trailing partial one). Session-scoped.
+- `robomimic_file`: Path of `lift_tiny.hdf5`, robomimic v1.5 layout, stepped in robosuite Lift
+  (6 demos x 15 steps; demos 1, 3, 4, 5 successful, some with reward back to 0). Session-scoped.
+- `http_server`: a real HTTP server on 127.0.0.1 serving `http_server.root` (a fresh folder
+  per test), honouring `Range: bytes=N-`; `http_server.mode` switches it to "normal",
+  "drop" (announce the full Content-Length, send `drop_after` bytes, close), "404", "500" or
+  "ignore_range" (always 200 with the whole file). Every request is logged in
+  `http_server.requests`. The server thread lives for the session; its state is reset per test.
+
+The file builders (`write_d4rl`, `write_robomimic`, ...) live in tests/fixtures.py.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import urllib.parse
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import pytest
+
+from fixtures import make_hopper_file, make_lift_file
+
+
+@pytest.fixture(scope="session")
+def d4rl_file(tmp_path_factory) -> Path:
+    return make_hopper_file(tmp_path_factory.mktemp("d4rl") / "hopper_tiny.hdf5")
+
+
+@pytest.fixture(scope="session")
+def robomimic_file(tmp_path_factory) -> Path:
+    return make_lift_file(tmp_path_factory.mktemp("robomimic") / "lift_tiny.hdf5")
+
+
+# ---------------------------------------------------------------------------------------------
+# Local HTTP server
+# ---------------------------------------------------------------------------------------------
+
+MODES = ("normal", "drop", "404", "500", "ignore_range")
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server_version = "TestFileServer/1.0"
+
+    def log_message(self, *args):  # keep pytest output clean
+        pass
+
+    def do_GET(self):
+        state: FileServer = self.server.state
+        range_header = self.headers.get("Range")
+        mode = state.mode
+        state.requests.append({"path": self.path, "range": range_header, "mode": mode})
+        if mode == "404":
+            return self.send_error(404, "Not Found")
+        if mode == "500":
+            return self.send_error(500, "Internal Server Error")
+        relative = urllib.parse.unquote(urllib.parse.urlsplit(self.path).path).lstrip("/")
+        if state.root is None:
+            return self.send_error(404, "Not Found")
+        file = (state.root / relative).resolve()
+        if not file.is_file() or state.root.resolve() not in file.parents:
+            return self.send_error(404, "Not Found")
+        data = file.read_bytes()
+        size, start, status = len(data), 0, 200
+        if range_header and mode != "ignore_range":
+            match = re.fullmatch(r"bytes=(\d+)-", range_header.strip())
+            if match:
+                start = int(match.group(1))
+                if start >= size:
+                    self.send_response(416, "Range Not Satisfiable")
+                    self.send_header("Content-Range", f"bytes */{size}")
+                    self.send_header("Content-Length", "0")
+                    self.end_headers()
+                    return
+                status = 206
+        body = data[start:]
+        self.send_response(status)
+        self.send_header("Content-Type", "application/octet-stream")
+        self.send_header("Content-Length", str(len(body)))
+        self.send_header("Accept-Ranges", "none" if mode == "ignore_range" else "bytes")
+        if status == 206:
+            self.send_header("Content-Range", f"bytes {start}-{size - 1}/{size}")
+        self.end_headers()
+        if mode == "drop":
+            body = body[: state.drop_after]
+            self.close_connection = True
+        try:
+            self.wfile.write(body)
+            self.wfile.flush()
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+
+
+class FileServer:
+    """State of the session's server; tests switch `mode` and read `requests`."""
+
+    def __init__(self):
+        self.root: Path | None = None
+        self.mode = "normal"
+        self.drop_after = 0
+        self.requests: list[dict] = []
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
+        self.httpd.daemon_threads = True
+        self.httpd.state = self
+        self.port = self.httpd.server_address[1]
+        self.base_url = f"http://127.0.0.1:{self.port}"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+        self.thread.start()
+
+    def url(self, relative: str) -> str:
+        return f"{self.base_url}/{relative.lstrip('/')}"
+
+    def set_mode(self, mode: str, drop_after: int = 0) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}")
+        self.mode, self.drop_after = mode, drop_after
+
+    def put(self, relative: str, content: bytes) -> Path:
+        """Serve `content` at `/<relative>`."""
+        path = self.root / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(content)
+        return path
+
+    def reset(self, root: Path) -> None:
+        self.root, self.mode, self.drop_after = Path(root), "normal", 0
+        self.requests.clear()
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+@pytest.fixture(scope="session")
+def _file_server():
+    server = FileServer()
+    yield server
+    server.close()
+
+
+@pytest.fixture
+def http_server(_file_server, tmp_path_factory, monkeypatch) -> FileServer:
+    """The session's local server, reset for this test to serve a fresh empty folder."""
+    # a proxy from the environment must not intercept requests to the local server
+    monkeypatch.setenv("no_proxy", "127.0.0.1,localhost")
+    monkeypatch.setenv("NO_PROXY", "127.0.0.1,localhost")
+    _file_server.reset(tmp_path_factory.mktemp("served"))
+    yield _file_server
+    _file_server.reset(_file_server.root)
