@@ -1,0 +1,475 @@
+"""Conservative Q-Learning (CQL): SAC whose critics are pushed down on actions the data lacks.
+
+Kumar et al. 2020 as implemented in CORL (tinkoff-ai/CORL, algorithms/offline/cql.py), the CQL
+baseline of Omori, Dong & Ross, "Should We Ever Prefer Decision Transformer for Offline RL?": a
+tanh-Gaussian actor, twin Q networks with target copies, automatic entropy tuning, and a critic
+penalty min_q_weight * (log-sum-exp of Q over sampled actions - Q of the data's action).
+"""
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from tqdm import tqdm
+
+import common
+
+
+@dataclass
+class Args:
+    dataset: str = "hopper-medium-replay"
+    """registered dataset name (see README) or a path to a local .hdf5 file"""
+    env: Optional[str] = None
+    """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
+    seed: int = 0
+    """seed of the network init, the batches, the sampled actions and the evaluation episodes"""
+    device: str = "cuda" if torch.cuda.is_available() else "cpu"
+    """torch device"""
+    epochs: int = 100
+    """training iterations (the paper's 'iterations')"""
+    steps_per_epoch: int = 1250
+    """gradient steps per iteration"""
+    batch_size: int = 2048
+    """transitions per gradient step"""
+    discount: float = 0.99
+    """discount factor"""
+    policy_lr: float = 3e-4
+    """Adam learning rate of the actor and of the entropy temperature"""
+    qf_lr: Optional[float] = None
+    """Adam learning rate of the Q networks and of the Lagrange multiplier (default: 3e-4 D4RL, 1e-3 robomimic)"""
+    actor_hidden_dims: Optional[tuple[int, ...]] = None
+    """actor hidden layer sizes (default: 256 256 256 on D4RL as CORL, 300 400 on robomimic)"""
+    critic_hidden_dims: tuple[int, ...] = (256, 256, 256)
+    """hidden layer sizes of each Q network (CORL's)"""
+    soft_target_update_rate: float = 5e-3
+    """tau of the target networks' Polyak update"""
+    target_update_period: int = 1
+    """update the target networks every this many gradient steps"""
+    alpha_multiplier: float = 1.0
+    """multiplier of the entropy temperature in the losses"""
+    autotune: bool = True
+    """tune the entropy temperature towards a target entropy of -act_dim"""
+    cql_n_actions: int = 10
+    """actions sampled per state (each of: uniform, policy at s, policy at s') for the penalty"""
+    cql_min_q_weight: float = 5.0
+    """weight of the conservative penalty"""
+    cql_temperature: float = 1.0
+    """temperature of the penalty's log-sum-exp"""
+    cql_importance_sample: bool = True
+    """weight the sampled actions' Q by 1 / their sampling density inside the log-sum-exp"""
+    cql_lagrange: Optional[bool] = None
+    """tune the penalty weight by dual gradient descent (default: off on D4RL, on for robomimic; see README)"""
+    cql_target_action_gap: Optional[float] = None
+    """Lagrange threshold tau the penalty is driven to (default: -1 D4RL, 5 robomimic; unused without --cql-lagrange)"""
+    reward_scale: float = 1.0
+    """training reward = reward_scale * sparse reward + reward_bias"""
+    reward_bias: float = 0.0
+    """added to every transition's reward (note: a nonzero bias makes the sparse reward dense)"""
+    normalize_states: Optional[bool] = None
+    """standardize states with the dataset mean/std (default: on for D4RL, off for robomimic)"""
+    eval_every: int = 10
+    """evaluate every this many epochs (and always after the last)"""
+    eval_episodes: int = 50
+    """episodes per evaluation during training"""
+    final_eval_episodes: int = 100
+    """episodes of the evaluation after the last epoch"""
+    eval_envs: int = 50
+    """envs stepping together during evaluation; more episodes run in further rounds"""
+    run_dir: Optional[str] = None
+    """output folder (default: runs/<algo>__<dataset>__s<seed>)"""
+    resume: bool = False
+    """continue the run in `run_dir` from its last checkpoint"""
+    track: bool = False
+    """log to Weights & Biases (WANDB_MODE is respected)"""
+    wandb_project: str = "sparse-dt-vs-fbc"
+    """wandb project name"""
+
+
+def resolve_benchmark_defaults(args: Args, benchmark: str) -> Args:
+    """Args with every `None` default filled in for "d4rl" or "robomimic" (the paper's table)."""
+    d4rl = benchmark == "d4rl"
+    defaults = dict(
+        qf_lr=3e-4 if d4rl else 1e-3,
+        actor_hidden_dims=(256, 256, 256) if d4rl else (300, 400),
+        cql_lagrange=not d4rl,
+        cql_target_action_gap=-1.0 if d4rl else 5.0,
+        normalize_states=d4rl,
+    )
+    return dataclasses.replace(args, **{k: v for k, v in defaults.items() if getattr(args, k) is None})
+
+
+class Actor(nn.Module):
+    """Tanh-Gaussian policy: normalized state -> Gaussian over pre-tanh actions, squashed into the action box."""
+
+    def __init__(self, obs_dim, act_dim, hidden_dims, obs_mean, obs_std, act_low, act_high):
+        super().__init__()
+        layers, width = [], obs_dim
+        for hidden in hidden_dims:
+            layers += [nn.Linear(width, hidden), nn.ReLU()]
+            width = hidden
+        self.net = nn.Sequential(*layers, nn.Linear(width, 2 * act_dim))  # -> (mean, log_std)
+        nn.init.xavier_uniform_(self.net[-1].weight, gain=1e-2)
+        nn.init.zeros_(self.net[-1].bias)
+        self.log_std_multiplier = nn.Parameter(torch.tensor(1.0))
+        self.log_std_offset = nn.Parameter(torch.tensor(-1.0))
+        self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
+        self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
+        self.register_buffer("act_scale", torch.as_tensor((act_high - act_low) / 2, dtype=torch.float32))
+        self.register_buffer("act_bias", torch.as_tensor((act_high + act_low) / 2, dtype=torch.float32))
+
+    def normalize(self, obs):
+        return (obs - self.obs_mean) / self.obs_std
+
+    def gaussian(self, norm_obs):  # (..., obs_dim) -> mean, log_std (..., act_dim)
+        mean, log_std = self.net(norm_obs).chunk(2, dim=-1)
+        return mean, (self.log_std_multiplier * log_std + self.log_std_offset).clamp(-20.0, 2.0)
+
+    def forward(self, norm_obs, generator, num_samples=None):
+        """Reparameterized samples and their log-density: (B, obs_dim) -> (B, act_dim), (B,),
+        or with `num_samples` N: (B, N, act_dim), (B, N)."""
+        mean, log_std = self.gaussian(norm_obs)
+        if num_samples is not None:
+            mean = mean.unsqueeze(1).expand(-1, num_samples, -1)
+            log_std = log_std.unsqueeze(1).expand(-1, num_samples, -1)
+        noise = torch.randn(mean.shape, device=mean.device, generator=generator)
+        pre_tanh = mean + log_std.exp() * noise
+        # log N(pre_tanh; mean, std) - log|d tanh/du| (stable form), then the affine map to the box
+        log_prob = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+        log_prob = log_prob - 2 * (math.log(2) - pre_tanh - F.softplus(-2 * pre_tanh))
+        log_prob = log_prob.sum(-1) - torch.log(self.act_scale).sum()
+        return torch.tanh(pre_tanh) * self.act_scale + self.act_bias, log_prob
+
+    @torch.no_grad()
+    def act(self, obs):  # raw (B, obs_dim) -> deterministic action tanh(mean) in the box (B, act_dim)
+        mean, _ = self.gaussian(self.normalize(obs))
+        return torch.tanh(mean) * self.act_scale + self.act_bias
+
+
+class VectorizedLinear(nn.Module):
+    """`num_nets` independent linear layers in one batched matmul: (num_nets, rows, in) -> (num_nets, rows, out)."""
+
+    def __init__(self, in_features, out_features, num_nets, gain):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(num_nets, in_features, out_features))
+        self.bias = nn.Parameter(torch.zeros(num_nets, 1, out_features))
+        for w in self.weight.data:  # CORL's orthogonal init, member by member
+            nn.init.orthogonal_(w, gain=gain)
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class TwinQ(nn.Module):
+    """The two Q networks, evaluated together: Q(s, a) for state (B, obs_dim) and actions
+    (B, act_dim) or (B, N, act_dim) -> (2, B) or (2, B, N)."""
+
+    def __init__(self, obs_dim, act_dim, hidden_dims, num_nets=2):
+        super().__init__()
+        dims = [obs_dim + act_dim, *hidden_dims, 1]
+        self.layers = nn.ModuleList(
+            VectorizedLinear(i, o, num_nets, gain=1e-2 if o == 1 else math.sqrt(2)) for i, o in zip(dims, dims[1:])
+        )
+        self.num_nets = num_nets
+
+    def forward(self, norm_obs, actions):
+        if actions.dim() == 3:
+            norm_obs = norm_obs.unsqueeze(1).expand(-1, actions.shape[1], -1)
+        x = torch.cat([norm_obs, actions], dim=-1)
+        batch_shape = x.shape[:-1]
+        x = x.reshape(1, -1, x.shape[-1]).expand(self.num_nets, -1, -1)  # (2, rows, obs_dim + act_dim)
+        for layer in self.layers[:-1]:
+            x = F.relu(layer(x))
+        return self.layers[-1](x).reshape(self.num_nets, *batch_shape)
+
+
+# what `CQL.update` returns, one number each, per gradient step
+STATS = ("qf1_loss", "qf2_loss", "cql_diff1", "cql_diff2", "actor_loss", "alpha", "alpha_prime", "q_data")
+
+
+class CQL:
+    """The actor, the twin critics and their targets, the temperatures, their optimizers, and one
+    gradient step of CQL (`update`). `args` must have its benchmark defaults resolved."""
+
+    def __init__(self, args, obs_dim, act_dim, obs_mean, obs_std, act_low, act_high, device):
+        self.args = args
+        self.actor = Actor(obs_dim, act_dim, args.actor_hidden_dims, obs_mean, obs_std, act_low, act_high).to(device)
+        self.critic = TwinQ(obs_dim, act_dim, args.critic_hidden_dims).to(device)
+        self.target_critic = TwinQ(obs_dim, act_dim, args.critic_hidden_dims).to(device)
+        self.target_critic.load_state_dict(self.critic.state_dict())
+        self.target_critic.requires_grad_(False)
+        self.log_alpha = torch.zeros((), device=device, requires_grad=True)  # SAC entropy temperature
+        self.log_alpha_prime = torch.ones((), device=device, requires_grad=True)  # Lagrange multiplier
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=args.qf_lr)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.policy_lr)
+        self.alpha_prime_optimizer = torch.optim.Adam([self.log_alpha_prime], lr=args.qf_lr)
+        self.target_entropy = -float(act_dim)
+        # log-density of a uniform action in the box, for importance sampling
+        self.random_density = -float(np.log(act_high - act_low).sum())
+        self.act_low = torch.as_tensor(act_low, dtype=torch.float32, device=device)
+        self.act_high = torch.as_tensor(act_high, dtype=torch.float32, device=device)
+        self.num_updates = 0
+
+    def conservative_gap(self, q_data, q_rand, q_current, q_next, log_pi_current, log_pi_next):
+        """log-sum-exp over sampled actions minus Q of the data action, per net: (2, B, ...) -> (2,)."""
+        a = self.args
+        if a.cql_importance_sample:  # sum_a exp(Q(s,a)) / p(a), estimated with each sample's density
+            sampled = [q_rand - self.random_density, q_next - log_pi_next, q_current - log_pi_current]
+        else:
+            sampled = [q_rand, q_data.unsqueeze(-1), q_next, q_current]
+        log_sum_exp = torch.logsumexp(torch.cat(sampled, dim=-1) / a.cql_temperature, dim=-1) * a.cql_temperature
+        return (log_sum_exp - q_data).mean(-1)
+
+    def update(self, obs, actions, rewards, next_obs, dones, generator):
+        """One gradient step on a batch (normalized states); returns the `STATS` as one tensor."""
+        a, n = self.args, self.args.cql_n_actions
+
+        # Temperature and actor (SAC): maximize min Q + entropy
+        new_actions, log_pi = self.actor(obs, generator)  # (B, act_dim), (B,)
+        alpha_loss = -(self.log_alpha * (log_pi.detach() + self.target_entropy)).mean()
+        alpha = (self.log_alpha.exp() if a.autotune else torch.ones_like(self.log_alpha)).detach() * a.alpha_multiplier
+        actor_loss = (alpha * log_pi - self.critic(obs, new_actions).min(0).values).mean()
+
+        # Critics: TD towards the min of the target twins (deterministic backup, as CORL's default) ...
+        with torch.no_grad():
+            next_actions, _ = self.actor(next_obs, generator)
+            target_q = self.target_critic(next_obs, next_actions).min(0).values  # (B,)
+            td_target = rewards + (1.0 - dones) * a.discount * target_q
+            # ... plus the conservative penalty over actions sampled uniformly, and from pi at s and at s'
+            random_actions = self.act_low + (self.act_high - self.act_low) * torch.rand(
+                (len(obs), n, len(self.act_low)), device=obs.device, generator=generator)
+            current_actions, log_pi_current = self.actor(obs, generator, n)  # (B, N, act_dim), (B, N)
+            next_sampled_actions, log_pi_next = self.actor(next_obs, generator, n)
+        all_actions = torch.cat([actions.unsqueeze(1), random_actions, current_actions, next_sampled_actions], 1)
+        q_all = self.critic(obs, all_actions)  # (2, B, 1 + 3N): one pass for every Q the critic loss needs
+        q_data, q_rand, q_current, q_next = q_all[..., 0], *q_all[..., 1:].split(n, dim=-1)
+        td_loss = (q_data - td_target).pow(2).mean(-1)  # (2,): qf1_loss, qf2_loss
+        gap = self.conservative_gap(q_data, q_rand, q_current, q_next, log_pi_current, log_pi_next)  # (2,)
+        if a.cql_lagrange:  # alpha_prime grows while the gap exceeds the threshold, shrinks below it
+            alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)
+            penalty = alpha_prime.detach() * a.cql_min_q_weight * (gap - a.cql_target_action_gap)
+            alpha_prime_loss = -0.5 * (alpha_prime * a.cql_min_q_weight * (gap.detach() - a.cql_target_action_gap)).sum()
+        else:
+            alpha_prime = torch.zeros_like(self.log_alpha_prime)
+            penalty = a.cql_min_q_weight * gap
+        critic_loss = td_loss.sum() + penalty.sum()
+
+        if a.autotune:
+            self.alpha_optimizer.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_optimizer.step()
+        self.actor_optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        self.critic_optimizer.zero_grad(set_to_none=True)  # also drops the actor loss's gradient on the critics
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        if a.cql_lagrange:
+            self.alpha_prime_optimizer.zero_grad(set_to_none=True)
+            alpha_prime_loss.backward()
+            self.alpha_prime_optimizer.step()
+
+        self.num_updates += 1
+        if self.num_updates % a.target_update_period == 0:
+            with torch.no_grad():
+                for target, online in zip(self.target_critic.parameters(), self.critic.parameters()):
+                    target.lerp_(online, a.soft_target_update_rate)
+        return torch.stack([td_loss[0], td_loss[1], gap[0], gap[1], actor_loss, alpha, alpha_prime, q_data.mean()]).detach()
+
+    def state_dict(self):
+        return {
+            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            "target_critic": self.target_critic.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(), "log_alpha_prime": self.log_alpha_prime.detach().clone(),
+            "actor_optimizer": self.actor_optimizer.state_dict(), "critic_optimizer": self.critic_optimizer.state_dict(),
+            "alpha_optimizer": self.alpha_optimizer.state_dict(),
+            "alpha_prime_optimizer": self.alpha_prime_optimizer.state_dict(), "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state):
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.target_critic.load_state_dict(state["target_critic"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+            self.log_alpha_prime.copy_(state["log_alpha_prime"])
+        for name in ("actor_optimizer", "critic_optimizer", "alpha_optimizer", "alpha_prime_optimizer"):
+            getattr(self, name).load_state_dict(state[name])
+        self.num_updates = state["num_updates"]
+
+
+@torch.no_grad()
+def evaluate(actor, envs, data, num_episodes, seed, device):
+    """Play episodes seeded seed, seed+1, ... (the first `num_episodes` started, in rounds of
+    envs.num_envs) with the deterministic policy; returns each episode's env return and score."""
+    actor.eval()
+    returns, scores = [], []
+    for first in range(0, num_episodes, envs.num_envs):
+        seeds = list(range(seed + first, seed + min(first + envs.num_envs, num_episodes)))
+        obs, done = envs.reset(seeds), np.zeros(len(seeds), dtype=bool)
+        while not done.all():
+            action = actor.act(torch.as_tensor(obs, device=device)).cpu().numpy()
+            obs, _, done = envs.step(action)
+        returns.append(envs.returns.copy())
+        scores.append(data.score(envs.returns, envs.successes))
+    actor.train()
+    return np.concatenate(returns), np.concatenate(scores)
+
+
+def save_atomic(path: Path, write) -> None:
+    """Write through a temporary file and rename, so a kill never leaves half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def main(args: Args):
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    device = torch.device(args.device)
+
+    # Data: sparse-reward transitions (common.py) -> normalized tensors on the device
+    data = common.load_dataset(args.dataset, env=args.env)
+    args = resolve_benchmark_defaults(args, data.benchmark)
+    algo = Path(__file__).stem
+    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}__s{args.seed}")
+    checkpoint_path = run_dir / "checkpoint.pt"
+    if (run_dir / "summary.json").exists() and args.resume:
+        print(f"{run_dir} is finished already (summary.json exists)")
+        return json.loads((run_dir / "summary.json").read_text())
+    if checkpoint_path.exists() and not args.resume:
+        sys.exit(f"error: {run_dir} holds a run already: pass --resume to continue it, or delete the folder")
+    obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
+    obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
+    print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
+
+    def to_device(array):
+        return torch.as_tensor(np.asarray(array, dtype=np.float32), device=device)
+
+    observations = to_device((data.observations - obs_mean) / obs_std)
+    next_observations = to_device((data.next_observations - obs_mean) / obs_std)
+    actions = to_device(data.actions)
+    rewards = to_device(args.reward_scale * data.rewards + args.reward_bias)  # sparse: nonzero on last steps only
+    # A timeout is not a terminal: its next state is still bootstrapped. Neither is a terminal flag
+    # inside a trajectory (robomimic marks every success state done): the sparse reward arrives on
+    # the trajectory's last step, and a terminal before it would stop that reward from propagating.
+    last_step = np.zeros(len(data.terminals), dtype=bool)
+    last_step[data.traj_starts + data.traj_lengths - 1] = True
+    dones = to_device(data.terminals & last_step)
+
+    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)))
+    act_space = envs.envs[0].action_space
+    agent = CQL(args, data.obs_dim, data.act_dim, obs_mean, obs_std, act_space.low, act_space.high, device)
+    generator = torch.Generator(device=device).manual_seed(args.seed)
+    actor_params = sum(p.numel() for p in agent.actor.parameters())
+    params = actor_params + sum(p.numel() for p in agent.critic.parameters())  # targets excluded
+
+    # State of the run: everything a resumed run needs to continue exactly
+    start_epoch, evals, clock = 0, [], {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
+    wandb_id = None
+    if args.resume and checkpoint_path.exists():
+        ckpt = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        agent.load_state_dict(ckpt["agent"])
+        generator.set_state(ckpt["generator"].cpu())
+        start_epoch, evals, clock, wandb_id = ckpt["epoch"], ckpt["evals"], ckpt["clock"], ckpt["wandb_id"]
+        print(f"resuming {run_dir} after epoch {start_epoch}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config = {**asdict(args), "algo": algo, "params": params, "actor_params": actor_params,
+              "num_trajectories": data.num_trajectories, "num_transitions": len(data.observations)}
+    save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir)
+        wandb_id = wandb.run.id  # kept in the checkpoint so a resumed run logs to the same wandb run
+
+    started, wall_before = time.perf_counter(), clock["wall_s"]
+
+    def wall_s():  # seconds of training and evaluation, summed over resumed sessions
+        return wall_before + time.perf_counter() - started
+
+    def log_eval(epoch, num_episodes):
+        t0 = time.perf_counter()
+        returns, scores = evaluate(agent.actor, envs, data, num_episodes, seed=10_000 * args.seed, device=device)
+        clock["eval_s"] += time.perf_counter() - t0
+        row = {"epoch": epoch, "step": epoch * args.steps_per_epoch, "wall_s": round(wall_s(), 3),
+               "return_mean": returns.mean(), "return_std": returns.std(), "score": scores.mean()}
+        evals.append(row)
+        if args.track:
+            wandb.log({"charts/score": row["score"], "charts/return_mean": row["return_mean"]}, step=row["step"])
+        return row
+
+    def write_evals(path):
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["epoch", "step", "wall_s", "return_mean", "return_std", "score"])
+            writer.writeheader()
+            writer.writerows(evals)
+
+    # Training loop
+    bar = tqdm(total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}")
+    for epoch in range(start_epoch + 1, args.epochs + 1):
+        epoch_start = time.perf_counter()
+        stats = torch.empty(args.steps_per_epoch, len(STATS), device=device)
+        for step in range(args.steps_per_epoch):
+            idx = torch.randint(len(observations), (args.batch_size,), device=device, generator=generator)
+            batch = observations[idx], actions[idx], rewards[idx], next_observations[idx], dones[idx]
+            stats[step] = agent.update(*batch, generator)
+        bad = torch.nonzero(~torch.isfinite(stats).all(1))
+        if len(bad):  # checked once per epoch so the GPU is not synchronized every step
+            bad_step = (epoch - 1) * args.steps_per_epoch + int(bad[0]) + 1
+            name, value = next((n, v) for n, v in zip(STATS, stats[bad[0, 0]].tolist()) if not math.isfinite(v))
+            kept = f"the last good checkpoint is {checkpoint_path}" if checkpoint_path.exists() else "no checkpoint was written yet"
+            sys.exit(f"error: the loss became {value} ({name}) at gradient step {bad_step}; {kept}")
+        clock["train_s"] += time.perf_counter() - epoch_start
+        means = dict(zip(STATS, stats.mean(0).tolist()))
+        bar.update(args.steps_per_epoch)
+        bar.set_postfix(qf_loss=f"{means['qf1_loss']:.3g}", cql_diff=f"{means['cql_diff1']:.3g}", alpha=f"{means['alpha']:.3g}")
+        if args.track:
+            wandb.log({**{f"losses/{k}": v for k, v in means.items()},
+                       "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"]}, step=epoch * args.steps_per_epoch)
+
+        if epoch % args.eval_every == 0 or epoch == args.epochs:
+            row = log_eval(epoch, args.final_eval_episodes if epoch == args.epochs else args.eval_episodes)
+            clock["wall_s"] = wall_s()
+            bar.write(f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}")
+            save_atomic(run_dir / "evals.csv", write_evals)
+            ckpt = {"agent": agent.state_dict(), "generator": generator.get_state(), "epoch": epoch,
+                    "evals": evals, "clock": clock, "wandb_id": wandb_id}
+            save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
+    bar.close()
+    envs.close()
+
+    summary = {
+        "algo": algo, "dataset": data.name, "seed": args.seed,
+        "best_score": max(r["score"] for r in evals), "final_score": evals[-1]["score"],
+        "final_return_mean": evals[-1]["return_mean"], "params": params, "actor_params": actor_params,
+        "train_seconds": clock["train_s"], "eval_seconds": clock["eval_s"],
+        "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(clock["train_s"], 1e-9),
+        "num_trajectories": data.num_trajectories, "num_transitions": len(data.observations),
+    }
+    save_atomic(run_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    if args.track:
+        wandb.summary.update(summary)
+        wandb.finish()
+    print(f"best score {summary['best_score']:.3f}, final score {summary['final_score']:.3f} -> {run_dir}")
+    return summary
+
+
+if __name__ == "__main__":
+    cli_args = tyro.cli(Args)
+    try:
+        main(cli_args)
+    except common.DatasetError as err:
+        sys.exit(f"error: {err}")

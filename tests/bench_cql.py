@@ -1,0 +1,71 @@
+"""Benchmark of cql.py's gradient step (run by hand, not by pytest): grad steps/s at the paper's batch size.
+
+    python tests/bench_cql.py [--steps N] [--batch-size 2048] [--threads 1 2 ...]
+
+Times `cql.CQL.update` (the step `cql.py`'s loop runs, batch indexing included) with the paper's
+defaults for each benchmark: Hopper shapes (11-dim state, 3-dim action, D4RL settings) and Lift
+shapes (19-dim state, 7-dim action, robomimic settings: actor 300-400, Lagrange on), on the CPU at
+each thread count and on the GPU when there is one. The data are random tensors of a dataset's
+size: the step's cost does not depend on their values.
+"""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
+import cql  # noqa: E402
+
+SHAPES = {"d4rl (Hopper)": (11, 3), "robomimic (Lift)": (19, 7)}
+
+
+def steps_per_s(benchmark, obs_dim, act_dim, batch_size, steps, device):
+    args = cql.resolve_benchmark_defaults(cql.Args(batch_size=batch_size, device=device), benchmark)
+    low, high = -np.ones(act_dim, np.float32), np.ones(act_dim, np.float32)
+    agent = cql.CQL(args, obs_dim, act_dim, np.zeros(obs_dim), np.ones(obs_dim), low, high, device)
+    generator = torch.Generator(device=device).manual_seed(0)
+    n = 100_000
+    obs, next_obs = torch.randn(n, obs_dim, device=device), torch.randn(n, obs_dim, device=device)
+    actions = torch.rand(n, act_dim, device=device) * 2 - 1
+    rewards, dones = torch.zeros(n, device=device), torch.zeros(n, device=device)
+
+    def step():
+        idx = torch.randint(n, (batch_size,), device=device, generator=generator)
+        return agent.update(obs[idx], actions[idx], rewards[idx], next_obs[idx], dones[idx], generator)
+
+    for _ in range(2 if device == "cpu" else 20):  # warm-up (allocator, cuBLAS handles)
+        step()
+    if device == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(steps):
+        stats = step()
+    stats.sum().item()  # waits for the device
+    return steps / (time.perf_counter() - start)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=5, help="timed gradient steps on the CPU (x40 on the GPU)")
+    parser.add_argument("--batch-size", type=int, default=2048, help="transitions per step (the paper's: 2048)")
+    parser.add_argument("--threads", type=int, nargs="+", default=sorted({1, torch.get_num_threads()}))
+    opts = parser.parse_args()
+    full_run = 100 * 1250  # the paper's 100 iterations x 1250 steps
+    print(f"batch {opts.batch_size}; torch {torch.__version__}; paper run = {full_run} grad steps")
+    runs = [("cpu", t) for t in opts.threads] + ([("cuda", None)] if torch.cuda.is_available() else [])
+    for device, threads in runs:
+        if threads is not None:
+            torch.set_num_threads(threads)
+        name = f"cpu, {threads} thread(s)" if device == "cpu" else f"cuda ({torch.cuda.get_device_name()})"
+        for benchmark, (obs_dim, act_dim) in SHAPES.items():
+            steps = opts.steps * (40 if device == "cuda" else 1)
+            rate = steps_per_s(benchmark.split()[0], obs_dim, act_dim, opts.batch_size, steps, device)
+            print(f"{name:>28} | {benchmark:<17} | {rate:8.3f} grad steps/s | paper run {full_run / rate / 3600:8.1f} h")
+
+
+if __name__ == "__main__":
+    main()
