@@ -1,0 +1,560 @@
+"""The paper's results layout from a folder of runs: Tables 1 and 2, a cost table, learning curves.
+
+    python report.py --runs runs --out results [--expected-seeds 5]
+
+Writes to --out: `report.md` (every table, for "best during training" and "final"), `tables.csv`
+(the same cells, one row per table x metric x row x algo), `cost.csv`, and `curves/<dataset>.png`
+(score against gradient steps) plus `curves/<dataset>_wallclock.png` (against wall-clock seconds).
+
+How the numbers are made:
+- A run is a folder under --runs holding config.json or summary.json; its (algo, dataset, seed)
+  are read from summary.json (config.json for an unfinished run), never from the folder name.
+- A cell is mean ± std over the seeds of *finished* runs (summary.json), std the population std
+  (ddof=0). A cell over fewer seeds than --expected-seeds says `(n=k)`; unfinished runs are never
+  averaged in, only counted (`+k unfinished`); a cell with no finished run is `—`.
+- A group average (Medium, Medium-Replay, Medium-Expert, Total; robomimic Average) is the mean of
+  the per-dataset means ± the mean of the per-dataset stds, as the paper's Table 1 computes it
+  (e.g. BC Medium 53.91 ± 5.93 from stds 0.17, 5.6, 12.04); one over fewer datasets than the
+  group has says `(k/3 sets)`.
+- Bold: the highest mean of a row at the printed precision (ties all bold); on an average row only
+  among the methods that cover the most datasets.
+- A dataset goes to a table row by its name: env family (halfcheetah, hopper, walker2d/walker) and
+  split (medium, medium-replay, medium-expert) for D4RL, task (lift, can) for robomimic, so a local
+  file `hopper_medium_replay.hdf5` fills "Hopper - Medium Replay". A name that fits no row (or a
+  second name for a row already filled) goes to "Other datasets".
+- Learning curves: finished runs only, each method's mean over seeds at the evaluation steps all of
+  its seeds share, with a 95% confidence band of 1.96 x sample std (ddof=1) / sqrt(n).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import tyro
+
+PAPER_ALGOS = ("bc", "cql", "dt", "fbc", "fdt")  # the paper's column order
+REGISTERED = {  # registered dataset name -> (table, row key)
+    **{f"{env}-{split}": ("d4rl", (env, split)) for env in ("halfcheetah", "hopper", "walker2d")
+       for split in ("medium", "medium-replay", "medium-expert")},
+    "lift-mg": ("robomimic", "lift"), "can-mg": ("robomimic", "can"),
+}
+D4RL_FAMILIES = {"halfcheetah": "Half Cheetah", "hopper": "Hopper", "walker2d": "Walker"}
+D4RL_GROUPS = {"medium": "Medium", "medium-replay": "Medium-Replay", "medium-expert": "Medium-Expert"}
+ROBOMIMIC_TASKS = {"lift": "Lift", "can": "Can"}
+COLORS = {"bc": "tab:gray", "cql": "tab:purple", "dt": "tab:blue", "fbc": "tab:red", "fdt": "tab:green"}
+
+
+@dataclass
+class Args:
+    runs: str = "runs"
+    """root folder of the run folders (searched recursively)"""
+    out: str = "results"
+    """folder the report is written to"""
+    expected_seeds: int = 5
+    """seeds a complete cell has; a cell with another count says (n=k)"""
+    algos: Optional[tuple[str, ...]] = None
+    """table columns (default: every algorithm with a run, in the paper's order)"""
+    curves: bool = True
+    """draw the learning-curve PNGs"""
+
+
+# ---------------------------------------------------------------------------------------------
+# Runs
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Run:
+    path: Path
+    algo: str
+    dataset: str  # registered name or a local file's stem, as the scripts name it
+    seed: int
+    config: dict
+    summary: Optional[dict]  # None while unfinished
+    evals: dict = field(default_factory=dict)  # column -> np.ndarray, from evals.csv
+
+    @property
+    def finished(self) -> bool:
+        return self.summary is not None
+
+
+def dataset_name(arg: str) -> str:
+    """What the scripts call a --dataset argument: a file's stem, or the registered name."""
+    if arg.endswith((".hdf5", ".h5")) or os.sep in arg:
+        return Path(arg).stem
+    return arg.lower().removesuffix("-v2")
+
+
+def read_json(path: Path) -> Optional[dict]:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def read_evals(path: Path) -> dict:
+    """evals.csv as column -> float array ({} when missing or empty)."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError:
+        return {}
+    if not rows:
+        return {}
+    return {key: np.array([float(r[key]) if r[key] not in ("", None) else np.nan for r in rows])
+            for key in rows[0]}
+
+
+def load_runs(root: Path) -> tuple[list[Run], list[str]]:
+    """Every run folder under `root`; a second folder of the same (algo, dataset, seed) is left out
+    (a finished one is preferred) and named in the returned warnings."""
+    found, warnings = {}, []
+    for folder, _, files in sorted(os.walk(root)):
+        if "summary.json" not in files and "config.json" not in files:
+            continue
+        folder = Path(folder)
+        summary = read_json(folder / "summary.json") if "summary.json" in files else None
+        config = read_json(folder / "config.json") or {}
+        source = summary or config
+        try:
+            algo = str(source["algo"])
+            dataset = str(summary["dataset"]) if summary else dataset_name(str(config["dataset"]))
+            seed = int(source["seed"])
+        except (KeyError, TypeError, ValueError):
+            warnings.append(f"{folder}: no algo/dataset/seed in summary.json or config.json, left out")
+            continue
+        run = Run(folder, algo, dataset, seed, config, summary, read_evals(folder / "evals.csv"))
+        key = (algo, dataset, seed)
+        if key in found:
+            keep, drop = (run, found[key]) if run.finished and not found[key].finished else (found[key], run)
+            warnings.append(f"{drop.path}: a second run of {algo} {dataset} seed {seed} (kept {keep.path})")
+            run = keep
+        found[key] = run
+    return sorted(found.values(), key=lambda r: (r.algo, r.dataset, r.seed)), warnings
+
+
+# ---------------------------------------------------------------------------------------------
+# Datasets -> table rows
+# ---------------------------------------------------------------------------------------------
+
+
+def _has(token: str, name: str) -> bool:
+    return re.search(rf"(^|-){token}(-|$)", name) is not None
+
+
+def classify(name: str, env: Optional[str] = None):
+    """(table, row key) a dataset name fits, or None: ("d4rl", (family, split)) / ("robomimic", task).
+
+    `hopper_medium_replay`, `hopper-medium-replay-v2` -> ("d4rl", ("hopper", "medium-replay"));
+    `lift_mg_like`, `lift-mg` -> ("robomimic", "lift"); `env` (a D4RL file's --env) can name the family.
+    """
+    s = name.lower().replace("_", "-")
+    if s in REGISTERED:
+        return REGISTERED[s]
+    family = next((f for f in ("halfcheetah", "hopper", "walker2d") if _has(f, s)), None)
+    if family is None and _has("walker", s):
+        family = "walker2d"
+    if family is None and env:
+        family = next((f for f in ("halfcheetah", "hopper", "walker2d") if env.lower().startswith(f)), None)
+    if family is not None:
+        split = next((sp for sp in ("medium-expert", "medium-replay", "medium") if _has(sp, s)), None)
+        return ("d4rl", (family, split)) if split else None
+    if _has("ph", s) or _has("mh", s):  # robomimic's human sets are not the paper's (MG) rows
+        return None
+    if _has("lift", s):
+        return ("robomimic", "lift")
+    if _has("can", s) or _has("pickplacecan", s):
+        return ("robomimic", "can")
+    return None
+
+
+def row_label(table: str, key) -> str:
+    if table == "d4rl":
+        family, split = key
+        return f"{D4RL_FAMILIES[family]} - {D4RL_GROUPS[split].replace('-', ' ')}"
+    return ROBOMIMIC_TASKS[key]
+
+
+def assign_rows(runs: list[Run]) -> tuple[dict, list[str], list[str]]:
+    """(table, row key) -> the dataset name filling it; the datasets for "Other datasets"; notes.
+
+    When several names fit one row, the registered name wins, then the one with most finished runs."""
+    candidates, other = {}, []
+    envs = {r.dataset: r.config.get("env") for r in runs}
+    for name in sorted({r.dataset for r in runs}):
+        place = classify(name, envs.get(name))
+        if place is None:
+            other.append(name)
+        else:
+            candidates.setdefault(place, []).append(name)
+    rows, notes = {}, []
+    for place, names in candidates.items():
+        finished = {n: sum(r.finished and r.dataset == n for r in runs) for n in names}
+        names = sorted(names, key=lambda n: (n not in REGISTERED, -finished[n], n))
+        rows[place] = names[0]
+        for extra in names[1:]:
+            other.append(extra)
+            notes.append(f"`{extra}` also fits row {row_label(*place)} (taken by `{names[0]}`): listed under Other datasets")
+    return rows, sorted(other), notes
+
+
+# ---------------------------------------------------------------------------------------------
+# Cells
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Cell:
+    mean: Optional[float] = None  # None: no finished run
+    std: Optional[float] = None
+    n: int = 0  # finished seeds (per-dataset cell)
+    unfinished: int = 0
+    covered: Optional[int] = None  # average cells: datasets with a value, of `total`
+    total: Optional[int] = None
+    bold: bool = False
+    datasets: tuple = ()
+
+
+def dataset_cell(runs: list[Run], algo: str, dataset: str, metric: str) -> Cell:
+    """mean ± population std of `<metric>_score` over the finished seeds of (algo, dataset)."""
+    mine = [r for r in runs if r.algo == algo and r.dataset == dataset]
+    scores = np.array([float(r.summary[f"{metric}_score"]) for r in mine if r.finished])
+    cell = Cell(n=len(scores), unfinished=sum(not r.finished for r in mine), datasets=(dataset,))
+    if len(scores):
+        cell.mean, cell.std = float(scores.mean()), float(scores.std(ddof=0))
+    return cell
+
+
+def average_cell(cells: list[Cell], total: int) -> Cell:
+    """Mean of the per-dataset means ± mean of the per-dataset stds (the paper's group rows)."""
+    have = [c for c in cells if c.mean is not None]
+    cell = Cell(covered=len(have), total=total, datasets=tuple(d for c in cells for d in c.datasets))
+    if have:
+        cell.mean = float(np.mean([c.mean for c in have]))
+        cell.std = float(np.mean([c.std for c in have]))
+    return cell
+
+
+def mark_best(cells: dict[str, Cell], decimals: int = 2) -> None:
+    """Bold the highest mean at the printed precision; average cells only among the best-covered."""
+    have = {a: c for a, c in cells.items() if c.mean is not None}
+    if not have:
+        return
+    if any(c.covered is not None for c in have.values()):
+        most = max(c.covered for c in have.values())
+        have = {a: c for a, c in have.items() if c.covered == most}
+    best = max(round(c.mean, decimals) for c in have.values())
+    for c in have.values():
+        c.bold = round(c.mean, decimals) == best
+
+
+def fmt(cell: Cell, expected: int, decimals: int = 2) -> str:
+    notes = []
+    if cell.covered is None and cell.mean is not None and cell.n != expected:
+        notes.append(f"n={cell.n}")
+    if cell.covered is not None and cell.mean is not None and cell.covered < cell.total:
+        notes.append(f"{cell.covered}/{cell.total} sets")
+    if cell.unfinished:
+        notes.append(f"+{cell.unfinished} unfinished")
+    if cell.mean is None:
+        text = "—"
+    else:
+        text = f"{cell.mean:.{decimals}f} ± {cell.std:.{decimals}f}"
+        text = f"**{text}**" if cell.bold else text
+    return text + (f" ({', '.join(notes)})" if notes else "")
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Table:
+    name: str  # "d4rl", "robomimic", "other"
+    title: str
+    rows: list  # (label, {algo: Cell}, is_average)
+    sources: list  # notes: which dataset fills which row
+
+
+def build_tables(runs, algos, metric) -> list[Table]:
+    rows_of, other, _ = assign_rows(runs)
+    tables = []
+
+    # Table 1: D4RL, grouped by split, with the group averages and the total average
+    d4rl_rows, group_cells, sources = [], {a: [] for a in algos}, []
+    for split, group in D4RL_GROUPS.items():
+        present = [(f, rows_of[("d4rl", (f, split))]) for f in D4RL_FAMILIES if ("d4rl", (f, split)) in rows_of]
+        if not present:
+            continue
+        cells_by_family = []
+        for family, dataset in present:
+            cells = {a: dataset_cell(runs, a, dataset, metric) for a in algos}
+            mark_best(cells)
+            label = row_label("d4rl", (family, split))
+            d4rl_rows.append((label, cells, False))
+            cells_by_family.append(cells)
+            if dataset != f"{family}-{split}":
+                sources.append(f"{label} ← `{dataset}`")
+        averages = {a: average_cell([c[a] for c in cells_by_family], total=len(D4RL_FAMILIES)) for a in algos}
+        mark_best(averages)
+        d4rl_rows.append((f"{group} Average", averages, True))
+        for a in algos:
+            group_cells[a] += [c[a] for c in cells_by_family]
+    if d4rl_rows:
+        total = {a: average_cell(group_cells[a], total=len(D4RL_FAMILIES) * len(D4RL_GROUPS)) for a in algos}
+        mark_best(total)
+        d4rl_rows.append(("Total Average", total, True))
+        tables.append(Table("d4rl", "Table 1: sparsified D4RL, normalized score", d4rl_rows, sources))
+
+    # Table 2: robomimic success rate, Lift and Can, and their average
+    robo_rows, robo_cells, sources = [], {a: [] for a in algos}, []
+    for task, label in ROBOMIMIC_TASKS.items():
+        if ("robomimic", task) not in rows_of:
+            continue
+        dataset = rows_of[("robomimic", task)]
+        cells = {a: dataset_cell(runs, a, dataset, metric) for a in algos}
+        mark_best(cells)
+        robo_rows.append((label, cells, False))
+        for a in algos:
+            robo_cells[a].append(cells[a])
+        if dataset != f"{task}-mg":
+            sources.append(f"{label} ← `{dataset}`")
+    if robo_rows:
+        average = {a: average_cell(robo_cells[a], total=len(ROBOMIMIC_TASKS)) for a in algos}
+        mark_best(average)
+        robo_rows.append(("Average", average, True))
+        tables.append(Table("robomimic", "Table 2: robomimic (MG), success rate", robo_rows, sources))
+
+    # Datasets that fit no row of the paper's tables
+    if other:
+        rows = []
+        for dataset in other:
+            cells = {a: dataset_cell(runs, a, dataset, metric) for a in algos}
+            mark_best(cells)
+            rows.append((f"`{dataset}`", cells, False))
+        tables.append(Table("other", "Other datasets (the score each script logs)", rows, []))
+    return tables
+
+
+def table_markdown(table: Table, algos, expected: int) -> str:
+    header = "| Dataset | " + " | ".join(a.upper() for a in algos) + " |"
+    lines = [header, "|" + "---|" * (len(algos) + 1)]
+    for label, cells, is_average in table.rows:
+        label = f"**{label}**" if is_average else label
+        lines.append(f"| {label} | " + " | ".join(fmt(cells[a], expected) for a in algos) + " |")
+    if table.sources:
+        lines.append("")
+        lines.append("Rows from local files: " + "; ".join(table.sources) + ".")
+    return "\n".join(lines)
+
+
+def table_csv_rows(table: Table, algos, metric, expected):
+    for label, cells, is_average in table.rows:
+        for a in algos:
+            c = cells[a]
+            yield {"table": table.name, "metric": metric, "row": label.strip("`"), "algo": a,
+                   "mean": "" if c.mean is None else c.mean, "std": "" if c.std is None else c.std,
+                   "n": "" if is_average else c.n, "expected_n": "" if is_average else expected,
+                   "unfinished": "" if is_average else c.unfinished,
+                   "datasets_covered": c.covered if is_average else "", "datasets_total": c.total if is_average else "",
+                   "bold": int(c.bold), "datasets": ";".join(c.datasets)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Cost
+# ---------------------------------------------------------------------------------------------
+
+
+def cost_rows(runs, algos, reference="fbc"):
+    """Per method over its finished runs: parameters, budget, train wall-clock, grad steps/s; and,
+    against `reference` on the datasets both ran, the ratios of those (averaged over datasets)."""
+    done = [r for r in runs if r.finished]
+    by = {}
+    for r in done:
+        by.setdefault((r.algo, r.dataset), []).append(r)
+
+    def mean_of(algo, dataset, key):
+        return float(np.mean([float(r.summary[key]) for r in by[(algo, dataset)]]))
+
+    rows = []
+    for a in algos:
+        mine = [r for r in done if r.algo == a]
+        if not mine:
+            continue
+        params = [int(r.summary["params"]) for r in mine]
+        steps = [r.config["epochs"] * r.config["steps_per_epoch"] if {"epochs", "steps_per_epoch"} <= r.config.keys()
+                 else float(r.summary["grad_steps_per_s"]) * float(r.summary["train_seconds"]) for r in mine]
+        row = {"algo": a, "runs": len(mine), "params_min": min(params), "params_max": max(params),
+               "grad_steps_per_run": float(np.mean(steps)),
+               "train_s_per_run": float(np.mean([float(r.summary["train_seconds"]) for r in mine])),
+               "eval_s_per_run": float(np.mean([float(r.summary.get("eval_seconds", np.nan)) for r in mine])),
+               "grad_steps_per_s": float(np.mean([float(r.summary["grad_steps_per_s"]) for r in mine]))}
+        shared = sorted(d for (algo, d) in by if algo == a and (reference, d) in by)
+        if shared and a != reference:
+            ratio = lambda key, inverse=False: float(np.mean([  # noqa: E731
+                (mean_of(reference, d, key) / mean_of(a, d, key)) if inverse else (mean_of(a, d, key) / mean_of(reference, d, key))
+                for d in shared]))
+            row.update(params_x_ref=ratio("params"), train_s_x_ref=ratio("train_seconds"),
+                       step_time_x_ref=ratio("grad_steps_per_s", inverse=True), ratio_datasets=len(shared))
+        elif a == reference:
+            row.update(params_x_ref=1.0, train_s_x_ref=1.0, step_time_x_ref=1.0, ratio_datasets=len(shared))
+        rows.append(row)
+    return rows
+
+
+def cost_markdown(rows, reference="fbc") -> str:
+    ref = reference.upper()
+    lines = [f"| Method | Runs | Parameters | Grad steps / run | Train s / run | Grad steps / s | Eval s / run "
+             f"| Params × {ref} | Train s × {ref} | Time per step × {ref} |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        params = f"{r['params_min']:,}" if r["params_min"] == r["params_max"] else f"{r['params_min']:,}–{r['params_max']:,}"
+        ratios = [f"{r[k]:.2f}" if k in r else "—" for k in ("params_x_ref", "train_s_x_ref", "step_time_x_ref")]
+        lines.append(f"| {r['algo'].upper()} | {r['runs']} | {params} | {r['grad_steps_per_run']:,.0f} | "
+                     f"{r['train_s_per_run']:.1f} | {r['grad_steps_per_s']:.1f} | {r['eval_s_per_run']:.1f} | " + " | ".join(ratios) + " |")
+    lines += ["", f"Ratios are against {ref} on the datasets both ran (mean over those datasets). `Train s × {ref}` compares "
+              "the runs as they were budgeted; `Time per step × {ref}` (= {ref}'s grad steps/s ÷ the method's) is the "
+              "train wall-clock ratio at equal gradient steps, the paper's comparison (DT ≈ 3× FBC, params ≈ 2×)."
+              .replace("{ref}", ref)]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Learning curves
+# ---------------------------------------------------------------------------------------------
+
+
+def curve(runs: list[Run]):
+    """(steps, mean wall_s, mean score, 95% half-width or None) over runs, at the steps all share."""
+    runs = [r for r in runs if "step" in r.evals and "score" in r.evals]
+    if not runs:
+        return None
+    steps = sorted(set.intersection(*[set(r.evals["step"].tolist()) for r in runs]))
+    if not steps:
+        return None
+    pick = lambda r, key: np.array([r.evals[key][list(r.evals["step"]).index(s)] for s in steps])  # noqa: E731
+    scores = np.stack([pick(r, "score") for r in runs])  # (n_seeds, n_steps)
+    wall = np.stack([pick(r, "wall_s") for r in runs]).mean(0)
+    half = 1.96 * scores.std(0, ddof=1) / math.sqrt(len(runs)) if len(runs) > 1 else None
+    return np.array(steps), wall, scores.mean(0), half
+
+
+def plot_curves(runs, algos, out: Path, expected: int) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows_of, _, _ = assign_rows(runs)
+    label_of = {dataset: row_label(*place) for place, dataset in rows_of.items()}
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for dataset in sorted({r.dataset for r in runs if r.finished}):
+        place = classify(dataset)
+        ylabel = {"robomimic": "success rate", "d4rl": "D4RL normalized score"}.get(place[0] if place else None, "score")
+        title = f"{label_of[dataset]} ({dataset})" if dataset in label_of else dataset
+        for x_key, suffix, xlabel in (("step", "", "gradient steps"), ("wall_s", "_wallclock", "wall-clock seconds (train + eval)")):
+            fig, ax = plt.subplots(figsize=(5, 3.5))
+            drawn = False
+            for i, a in enumerate(algos):
+                mine = [r for r in runs if r.algo == a and r.dataset == dataset and r.finished]
+                c = curve(mine)
+                if c is None:
+                    continue
+                steps, wall, mean, half = c
+                x = steps if x_key == "step" else wall
+                n = len([r for r in mine if "score" in r.evals])
+                color = COLORS.get(a, f"C{i}")
+                ax.plot(x, mean, label=a.upper() + (f" (n={n})" if n != expected else ""), color=color, marker="o", ms=3)
+                if half is not None:
+                    ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.2, lw=0)
+                drawn = True
+            if drawn:
+                ax.set(title=title, xlabel=xlabel, ylabel=ylabel)
+                ax.grid(alpha=0.3)
+                ax.legend(fontsize=8)
+                fig.tight_layout()
+                path = out / f"{dataset}{suffix}.png"
+                fig.savefig(path, dpi=120)
+                written.append(path)
+            plt.close(fig)
+    return written
+
+
+# ---------------------------------------------------------------------------------------------
+# Report
+# ---------------------------------------------------------------------------------------------
+
+
+def status_markdown(runs, warnings, notes) -> str:
+    lines = []
+    for (a, d) in sorted({(r.algo, r.dataset) for r in runs}):
+        mine = [r for r in runs if r.algo == a and r.dataset == d]
+        done = [r.seed for r in mine if r.finished]
+        partial = [f"{r.seed} (epoch {int(r.evals['epoch'][-1]) if 'epoch' in r.evals else 0}/{r.config.get('epochs', '?')})"
+                   for r in mine if not r.finished]
+        lines.append(f"- {a.upper()} `{d}`: finished seeds {done or '—'}" + (f"; unfinished {', '.join(partial)}" if partial else ""))
+    return "\n".join(lines + [f"- note: {n}" for n in notes] + [f"- warning: {w}" for w in warnings])
+
+
+def main(args: Args) -> str:
+    root, out = Path(args.runs), Path(args.out)
+    runs, warnings = load_runs(root) if root.exists() else ([], [f"no folder {root}"])
+    present = {r.algo for r in runs}
+    algos = list(args.algos) if args.algos else [a for a in PAPER_ALGOS if a in present] + sorted(present - set(PAPER_ALGOS))
+    out.mkdir(parents=True, exist_ok=True)
+    finished = sum(r.finished for r in runs)
+    md = [f"# Results of `{root}`", "",
+          f"{finished} finished and {len(runs) - finished} unfinished runs. Each cell: mean ± std over seeds "
+          f"(population std) of the finished runs; `(n=k)` when a cell has k ≠ {args.expected_seeds} seeds, "
+          "`+k unfinished` for runs without summary.json (not averaged in), `—` for none. Averages: mean of the "
+          "per-dataset means ± mean of the per-dataset stds; `(k/N sets)` when it lacks some of its N datasets. "
+          "Bold: best mean of the row.", ""]
+    csv_rows = []
+    if not algos:
+        md.append("No runs found.")
+    for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
+        for table in build_tables(runs, algos, metric) if algos else []:
+            md += [f"## {table.title} — {heading}", "", table_markdown(table, algos, args.expected_seeds), ""]
+            csv_rows += list(table_csv_rows(table, algos, metric, args.expected_seeds))
+    with open(out / "tables.csv", "w", newline="") as f:
+        fields = ["table", "metric", "row", "algo", "mean", "std", "n", "expected_n", "unfinished",
+                  "datasets_covered", "datasets_total", "bold", "datasets"]
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(csv_rows)
+
+    costs = cost_rows(runs, algos)
+    if costs:
+        md += ["## Cost", "", cost_markdown(costs), ""]
+    with open(out / "cost.csv", "w", newline="") as f:
+        fields = ["algo", "runs", "params_min", "params_max", "grad_steps_per_run", "train_s_per_run", "eval_s_per_run",
+                  "grad_steps_per_s", "params_x_ref", "train_s_x_ref", "step_time_x_ref", "ratio_datasets"]
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(costs)
+
+    if args.curves and runs:
+        pngs = plot_curves(runs, algos, out / "curves", args.expected_seeds)
+        if pngs:
+            md += ["## Learning curves", "", "Mean over the finished seeds, band: 95% CI (1.96 × sample std / √n).", ""]
+            md += [f"![{p.stem}](curves/{p.name})" for p in pngs] + [""]
+    if runs or warnings:
+        _, _, notes = assign_rows(runs)
+        md += ["## Runs", "", status_markdown(runs, warnings, notes), ""]
+    text = "\n".join(md)
+    (out / "report.md").write_text(text)
+    return text
+
+
+if __name__ == "__main__":
+    print(main(tyro.cli(Args)))

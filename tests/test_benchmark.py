@@ -1,0 +1,177 @@
+"""benchmark.sh: the command set of --dry-run, and a tiny real sweep (skip finished, resume interrupted)."""
+
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmark.sh"
+PAPER_ALGOS = ["bc", "cql", "dt", "fbc", "fdt"]
+PAPER_DATASETS = [f"{e}-{s}" for e in ("halfcheetah", "hopper", "walker2d") for s in ("medium", "medium-replay", "medium-expert")]
+PAPER_DATASETS += ["lift-mg", "can-mg"]
+TINY = ["--epochs", "1", "--steps-per-epoch", "2", "--eval-episodes", "1", "--final-eval-episodes", "1",
+        "--eval-envs", "1", "--device", "cpu"]
+
+
+def bench(*args, cwd, env=None, timeout=120):
+    full_env = {k: v for k, v in os.environ.items()
+                if k not in ("ALGOS", "DATASETS", "SEEDS", "JOBS", "RUNS", "RESULTS", "PROFILE")}
+    full_env.update(PYTHON=sys.executable, **(env or {}))
+    return subprocess.run(["bash", str(SCRIPT), *args], cwd=cwd, env=full_env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def commands(stdout):
+    """The dry run's command lines, split into argument lists (comment lines left out)."""
+    return [shlex.split(line) for line in stdout.splitlines() if line and not line.startswith("#")]
+
+
+def run_key(cmd):
+    """(algo, dataset argument, seed, run dir) of one command line."""
+    opt = lambda flag: cmd[cmd.index(flag) + 1]  # noqa: E731
+    return Path(cmd[1]).stem, opt("--dataset"), int(opt("--seed")), opt("--run-dir")
+
+
+def test_dry_run_default_is_the_paper_sweep_with_the_scripts_defaults(tmp_path):
+    proc = bench("--dry-run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    cmds = commands(proc.stdout)
+    assert len(cmds) == 5 * 11 * 5
+    expected = {(a, d, s, f"runs/{a}__{d}__s{s}") for a in PAPER_ALGOS for d in PAPER_DATASETS for s in range(5)}
+    assert {run_key(c) for c in cmds} == expected
+    for cmd in cmds:
+        assert cmd[0] == sys.executable and cmd[1] == str(ROOT / "algos" / f"{run_key(cmd)[0]}.py")
+        assert len(cmd) == 8  # python script --dataset D --seed S --run-dir R: no budget flags, no --resume
+    assert not (tmp_path / "runs").exists()  # a dry run creates nothing
+
+
+def test_dry_run_overrides_by_environment_and_by_flags_agree(tmp_path):
+    lift = tmp_path / "data" / "lift_mg_like.hdf5"
+    env = {"ALGOS": "bc fbc", "DATASETS": f"Hopper-Medium-v2 {lift}", "SEEDS": "3 7", "RUNS": str(tmp_path / "r")}
+    by_env = bench("--dry-run", "--", "--device", "cpu", "--track", cwd=tmp_path, env=env)
+    by_flags = bench("--dry-run", "--algos", "bc fbc", "--datasets", f"Hopper-Medium-v2 {lift}", "--seeds", "3 7",
+                     "--runs", str(tmp_path / "r"), "--", "--device", "cpu", "--track", cwd=tmp_path)
+    assert by_env.returncode == 0 and by_flags.returncode == 0, by_env.stderr + by_flags.stderr
+    assert commands(by_env.stdout) == commands(by_flags.stdout)
+    cmds = commands(by_env.stdout)
+    names = {"Hopper-Medium-v2": "hopper-medium", str(lift): "lift_mg_like"}  # registered name / file stem
+    assert {run_key(c) for c in cmds} == {(a, d, s, f"{tmp_path}/r/{a}__{names[d]}__s{s}")
+                                          for a in ("bc", "fbc") for d in names for s in (3, 7)}
+    assert all(c[-3:] == ["--device", "cpu", "--track"] for c in cmds)  # passed through, last
+    assert "warning: no such file" in by_env.stderr  # the file does not exist: a dry run only warns
+
+
+def test_dry_run_quick_profile_adds_small_budgets_that_extra_arguments_override(tmp_path):
+    proc = bench("--quick", "--dry-run", "--", "--epochs", "3", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    cmds = commands(proc.stdout)
+    assert {run_key(c)[:3] for c in cmds} == {(a, d, s) for a in ("bc", "fbc") for d in ("hopper-medium-replay", "hopper-medium-expert")
+                                              for s in (0, 1, 2)}
+    for cmd in cmds:
+        assert "--steps-per-epoch" in cmd and "--eval-episodes" in cmd and "--final-eval-episodes" in cmd
+        assert cmd[-2:] == ["--epochs", "3"]  # after the profile's --epochs, so it wins
+    assert "profile quick, JOBS=2" in proc.stdout
+
+
+def test_dry_run_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
+    runs = tmp_path / "runs"
+    (runs / "bc__hopper-medium__s0").mkdir(parents=True)
+    (runs / "bc__hopper-medium__s0" / "summary.json").write_text("{}")
+    (runs / "fbc__hopper-medium__s0").mkdir()
+    (runs / "fbc__hopper-medium__s0" / "checkpoint.pt").write_bytes(b"")
+    proc = bench("--dry-run", "--algos", "bc fbc", "--datasets", "hopper-medium", "--seeds", "0 1", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    cmds = {run_key(c)[3]: c for c in commands(proc.stdout)}
+    assert set(cmds) == {"runs/fbc__hopper-medium__s0", "runs/bc__hopper-medium__s1", "runs/fbc__hopper-medium__s1"}
+    assert "--resume" in cmds["runs/fbc__hopper-medium__s0"]
+    assert "--resume" not in cmds["runs/bc__hopper-medium__s1"]
+    assert "# skip runs/bc__hopper-medium__s0 (finished" in proc.stdout
+    assert "# 3 to run, 1 finished" in proc.stdout
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--bogus"], "unknown option --bogus"),
+    (["--datasets", "hopper-tiny"], "unknown dataset 'hopper-tiny'"),
+    (["--seeds", "one"], "seeds must be integers"),
+    (["--jobs", "0"], "JOBS must be a positive integer"),
+    (["--profile", "fast"], "unknown profile 'fast'"),
+])
+def test_bad_choices_are_refused_before_anything_runs(tmp_path, args, message):
+    proc = bench("--dry-run", *args, cwd=tmp_path)
+    assert proc.returncode == 2 and message in proc.stderr
+
+
+def test_a_missing_script_is_refused_in_a_real_run(tmp_path):
+    proc = bench("--algos", "nosuchalgo", "--no-report", cwd=tmp_path)
+    assert proc.returncode == 2 and "no script" in proc.stderr and not (tmp_path / "runs").exists()
+
+
+def test_tiny_sweep_skips_finished_runs_and_resumes_an_interrupted_one(tmp_path, d4rl_file):
+    env = {"ALGOS": "bc fbc", "DATASETS": str(d4rl_file), "SEEDS": "0", "JOBS": "2",
+           "RUNS": str(tmp_path / "runs"), "RESULTS": str(tmp_path / "results")}
+    runs = tmp_path / "runs"
+    first = bench("--", *TINY, cwd=tmp_path, env=env, timeout=300)
+    assert first.returncode == 0, first.stdout + first.stderr
+    done = [runs / f"{a}__hopper_tiny__s0" for a in ("bc", "fbc")]
+    for run in done:
+        assert (run / "summary.json").exists()
+        log = (run / "log.txt").read_text()
+        assert log.startswith("=== ") and f"--run-dir {run}" in log.splitlines()[0] and "best score" in log
+    assert (tmp_path / "results" / "report.md").exists() and "## Other datasets" in first.stdout  # hopper_tiny: no split in its name
+
+    # started again: nothing reruns (logs and summaries untouched)
+    stamps = {p: p.stat().st_mtime_ns for run in done for p in (run / "log.txt", run / "summary.json")}
+    again = bench("--no-report", "--", *TINY, cwd=tmp_path, env=env)
+    assert again.returncode == 0, again.stderr
+    assert "0 runs to do, 2 finished" in again.stdout
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+    # a sweep stopped (SIGTERM) once its run has a checkpoint: the run is stopped, not finished ...
+    long = [*TINY, "--epochs", "4", "--steps-per-epoch", "100", "--eval-every", "1"]  # a checkpoint every epoch
+    env1 = {**env, "ALGOS": "bc", "SEEDS": "1"}
+    run = runs / "bc__hopper_tiny__s1"
+    full_env = {**{k: v for k, v in os.environ.items() if k not in env}, "PYTHON": sys.executable, **env1}
+    sweep = subprocess.Popen(["bash", str(SCRIPT), "--no-report", "--", *long], cwd=tmp_path, env=full_env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        while not (run / "checkpoint.pt").exists() and time.time() < deadline and sweep.poll() is None:
+            time.sleep(0.1)
+        assert (run / "checkpoint.pt").exists(), "no checkpoint was written"
+        sweep.send_signal(signal.SIGTERM)
+        out, _ = sweep.communicate(timeout=60)
+    finally:
+        if sweep.poll() is None:
+            os.killpg(sweep.pid, signal.SIGKILL)
+    assert sweep.returncode == 130, out
+    assert not (run / "summary.json").exists()
+    assert (run / "log.txt").read_text().rstrip().endswith("=== stopped")  # written after the script exited
+
+    # ... and the next sweep continues it with --resume, to the end
+    resumed = bench("--no-report", "--", *long, cwd=tmp_path, env=env1, timeout=300)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert "1 runs to do, 0 finished" in resumed.stdout
+    log = (run / "log.txt").read_text()
+    second_header = [line for line in log.splitlines() if line.startswith("=== ") and "stopped" not in line][1]
+    assert "--resume" in shlex.split(second_header)
+    assert "resuming" in log and (run / "summary.json").exists()
+    stopped_at = log.index("=== stopped")
+    assert log[stopped_at:].split("\n", 2)[1].startswith("=== ")  # nothing wrote after the stop: no orphan
+
+
+def test_a_failed_run_is_reported_with_its_log_and_does_not_stop_the_others(tmp_path, d4rl_file):
+    bad = tmp_path / "hopper_broken.hdf5"  # not an HDF5 file: the script exits 1 with a one-line error
+    bad.write_bytes(b"not an hdf5 file")
+    env = {"ALGOS": "bc", "DATASETS": f"{bad} {d4rl_file}", "SEEDS": "0", "RUNS": str(tmp_path / "runs")}
+    proc = bench("--no-report", "--", *TINY, cwd=tmp_path, env=env, timeout=300)
+    assert proc.returncode == 1
+    failed_log = tmp_path / "runs" / "bc__hopper_broken__s0" / "log.txt"
+    assert f"exit 1: {tmp_path}/runs/bc__hopper_broken__s0  (log: {failed_log})" in proc.stdout
+    assert "error:" in failed_log.read_text()
+    assert (tmp_path / "runs" / "bc__hopper_tiny__s0" / "summary.json").exists()
