@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
 import bc  # noqa: E402
 import common  # noqa: E402
 
-DEFAULT = "/work/shared/datasets/hopper_medium_replay.hdf5"
+DEFAULT = str(Path(__file__).resolve().parents[2] / "shared" / "datasets" / "hopper_medium_replay.hdf5")
 
 
 def bare_loop_steps_per_s(actor, obs, act, batch_size, steps):

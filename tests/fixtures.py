@@ -9,14 +9,17 @@ fixtures in conftest.py are made with them).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-SHARED_DATASETS = Path("/work/shared/datasets")
+# datasets made in the real simulators, kept beside the checkout (never committed); tests using
+# them are skipped where the folder is absent
+SHARED_DATASETS = Path(os.environ.get("SHARED_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
 
-# env_args of /work/shared/datasets/lift_mg_like.hdf5 (robosuite 1.5.2, Panda, OSC_POSE composite
+# env_args of SHARED_DATASETS/lift_mg_like.hdf5 (robosuite 1.5.2, Panda, OSC_POSE composite
 # controller, 20 Hz), copied verbatim so the fixtures do not need the shared folder;
 # test_common checks that it still equals the shared file's.
 LIFT_ENV_ARGS_JSON = (

@@ -2,7 +2,7 @@
 
 Nothing here reaches the internet: downloads go to a local HTTP server (conftest.http_server),
 datasets are made by stepping the real simulators (conftest.d4rl_file / robomimic_file) or written
-by hand (tests/fixtures.py). The last section checks the real files in /work/shared/datasets.
+by hand (tests/fixtures.py). The last section checks the real files in SHARED_DATASETS (tests/fixtures.py).
 """
 
 from __future__ import annotations
@@ -815,7 +815,7 @@ def test_robomimic_without_robosuite(robomimic_file):
 
 
 # ---------------------------------------------------------------------------------------------
-# Against reality: the datasets made in the real simulators (/work/shared/datasets/README.md)
+# Against reality: the datasets made in the real simulators (SHARED_DATASETS, see tests/fixtures.py)
 # ---------------------------------------------------------------------------------------------
 
 # file stem -> (transitions, trajectories, successes or None), as the README describes them
