@@ -1,0 +1,439 @@
+"""Filtered Decision Transformer (FDT): keep only the best trajectories, then the same DT as dt.py.
+
+Omori, Dong & Ross, "Should We Ever Prefer Decision Transformer for Offline RL?", section 3:
+sparse robomimic keeps the successful trajectories; sparsified D4RL keeps those whose final
+return is in the top `top_percent`% of final returns (FBC's filter, `diff algos/dt.py algos/fdt.py`).
+"""
+
+import csv
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from tqdm import tqdm
+
+import common
+
+# the paper's evaluation targets (Table 3) for sparsified D4RL, by env family
+D4RL_TARGET_RETURNS = {"HalfCheetah": 6000.0, "Hopper": 3600.0, "Walker2d": 5000.0}
+# returns are 0 or 1 under the paper's sparse robomimic rewards (common.py): a success is 1
+ROBOMIMIC_TARGET_RETURN = 1.0
+
+
+@dataclass
+class Args:
+    dataset: str = "hopper-medium-replay"
+    """registered dataset name (see README) or a path to a local .hdf5 file"""
+    top_percent: float = 10.0
+    """D4RL: keep the trajectories whose final return is in this top percentage"""
+    env: Optional[str] = None
+    """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
+    seed: int = 0
+    """seed of the network init, the batches, dropout and the evaluation episodes"""
+    device: str = "cuda" if torch.cuda.is_available() else "cpu"
+    """torch device"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """bf16: autocast matmuls to bfloat16 in training and evaluation; loss, weights, optimizer state stay fp32"""
+    epochs: int = 100
+    """training epochs"""
+    steps_per_epoch: int = 1000
+    """gradient steps per epoch (100 x 1000 = the reference code's 100k steps)"""
+    batch_size: int = 512
+    """context windows per gradient step"""
+    learning_rate: float = 1e-4
+    """AdamW learning rate (after warm-up)"""
+    weight_decay: float = 1e-4
+    """AdamW decoupled weight decay"""
+    warmup_steps: int = 10_000
+    """gradient steps of linear learning-rate warm-up, then constant (the reference code's 1e4)"""
+    grad_clip: float = 0.25
+    """max gradient norm"""
+    context_len: Optional[int] = None
+    """K, timesteps per context window (default: 20 on D4RL, 1 on robomimic)"""
+    embed_dim: int = 128
+    """transformer width"""
+    num_layers: int = 3
+    """transformer blocks"""
+    num_heads: int = 1
+    """attention heads"""
+    dropout: float = 0.1
+    """dropout on the embeddings, the attention weights and each residual branch"""
+    max_ep_len: int = 1000
+    """rows of the learned timestep embedding (later timesteps share the last row)"""
+    rtg_scale: Optional[float] = None
+    """returns-to-go are divided by this (default: 1000 on D4RL, 1 on robomimic)"""
+    target_return: Optional[tuple[float, ...]] = None
+    """evaluation target return(s), unscaled (default: HalfCheetah 6000, Hopper 3600, Walker2d 5000,
+    robomimic 1). With several, each is evaluated on the same episodes and logged as score@<target>;
+    the `score` column (and best/final score) is the first target's"""
+    normalize_states: Optional[bool] = None
+    """standardize states with the dataset mean/std (default: on for D4RL, off for robomimic)"""
+    eval_every: int = 10
+    """evaluate every this many epochs (and always after the last)"""
+    eval_episodes: int = 50
+    """episodes per evaluation during training"""
+    final_eval_episodes: int = 100
+    """episodes of the evaluation after the last epoch"""
+    eval_envs: int = 50
+    """envs stepping together during evaluation; more episodes run in further rounds"""
+    run_dir: Optional[str] = None
+    """output folder (default: runs/<algo>__<dataset>__s<seed>)"""
+    resume: bool = False
+    """continue the run in `run_dir` from its last checkpoint"""
+    track: bool = False
+    """log to Weights & Biases (WANDB_MODE is respected)"""
+    wandb_project: str = "sparse-dt-vs-fbc"
+    """wandb project name"""
+
+
+def keep_best_trajectories(data, top_percent):
+    """Boolean mask over trajectories: the successful ones (robomimic), or those whose final return
+    is at least the k-th largest, k = ceil(top_percent% of the trajectories) >= 1 (D4RL; ties kept)."""
+    if data.benchmark == "robomimic":
+        if not (data.traj_returns > 0).any():
+            raise common.DatasetError(f"{data.name} has no successful trajectory to keep")
+        return data.traj_returns > 0
+    if not 0 < top_percent <= 100:
+        raise common.DatasetError(f"--top-percent must be in (0, 100], got {top_percent}")
+    k = max(1, int(np.ceil(data.num_trajectories * top_percent / 100)))
+    threshold = np.sort(data.traj_returns)[::-1][k - 1]
+    return data.traj_returns >= threshold
+
+
+def returns_to_go(data):
+    """(N,) undiscounted return-to-go of each row inside its trajectory; for sparsified D4RL it is
+    the trajectory's total return on every row, for sparse robomimic 1 on a successful one."""
+    rtg = np.empty(len(data.rewards))
+    for start, length in zip(data.traj_starts, data.traj_lengths):
+        rtg[start : start + length] = np.cumsum(data.rewards[start : start + length][::-1])[::-1]
+    return rtg
+
+
+def trajectory_tensors(data, rtg_scale, device):
+    """What the context windows are gathered from, one entry per row on the device: returns-to-go
+    divided by rtg_scale (N, 1), states (N, obs_dim), actions (N, act_dim), timestep inside the
+    trajectory (N,), and the row where the trajectory ends, exclusive (N,)."""
+    rows_per_traj = lambda x: np.repeat(x, data.traj_lengths)  # noqa: E731
+    return (
+        torch.as_tensor(returns_to_go(data) / rtg_scale, dtype=torch.float32, device=device)[:, None],
+        torch.as_tensor(data.observations, device=device),
+        torch.as_tensor(data.actions, device=device),
+        torch.as_tensor(np.arange(len(data.observations)) - rows_per_traj(data.traj_starts), device=device),
+        torch.as_tensor(rows_per_traj(data.traj_starts + data.traj_lengths), device=device),
+    )
+
+
+def sample_windows(traj_end, K, batch_size, generator):
+    """Rows of `batch_size` context windows of K steps, and which of them are real (B, K).
+
+    A uniformly drawn first row is a trajectory drawn with probability proportional to its length
+    and a uniform start inside it (the reference code's sampling). A window running past its
+    trajectory's end is right-padded with repeats of the last row, marked False in the mask;
+    causal attention keeps padding out of every real position, and the loss skips it.
+    """
+    first = torch.randint(len(traj_end), (batch_size,), device=traj_end.device, generator=generator)
+    rows = first[:, None] + torch.arange(K, device=traj_end.device)  # (B, K)
+    end = traj_end[first][:, None]
+    return torch.minimum(rows, end - 1), rows < end
+
+
+class CausalSelfAttention(nn.Module):
+    def __init__(self, embed_dim, num_heads, dropout):
+        super().__init__()
+        self.num_heads, self.dropout = num_heads, dropout
+        self.qkv = nn.Linear(embed_dim, 3 * embed_dim)
+        self.proj = nn.Linear(embed_dim, embed_dim)
+        self.resid_drop = nn.Dropout(dropout)
+
+    def forward(self, x):  # (B, L, C)
+        B, L, C = x.shape
+        q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)  # (B, H, L, C/H)
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0, is_causal=True)
+        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, L, C)))
+
+
+class Block(nn.Module):
+    """GPT-2 block: x + attn(ln(x)), then x + mlp(ln(x)), with a ReLU MLP of width 4C."""
+
+    def __init__(self, embed_dim, num_heads, dropout):
+        super().__init__()
+        self.ln_1 = nn.LayerNorm(embed_dim)
+        self.attn = CausalSelfAttention(embed_dim, num_heads, dropout)
+        self.ln_2 = nn.LayerNorm(embed_dim)
+        self.mlp = nn.Sequential(
+            nn.Linear(embed_dim, 4 * embed_dim), nn.ReLU(), nn.Linear(4 * embed_dim, embed_dim), nn.Dropout(dropout)
+        )
+
+    def forward(self, x):  # (B, L, C)
+        x = x + self.attn(self.ln_1(x))
+        return x + self.mlp(self.ln_2(x))
+
+
+class DecisionTransformer(nn.Module):
+    """(R̂, s, a) triplets of K timesteps -> 3K tokens -> causal GPT -> action from each state token.
+
+    Each token is its own linear embedding plus a learned timestep embedding (no positional
+    embedding, as in the reference code), so a window's tokens mean the same wherever they sit.
+    """
+
+    def __init__(self, obs_dim, act_dim, embed_dim, num_layers, num_heads, dropout, max_ep_len,
+                 obs_mean, obs_std, act_low, act_high):
+        super().__init__()
+        self.max_ep_len = max_ep_len
+        self.embed_timestep = nn.Embedding(max_ep_len, embed_dim)
+        self.embed_return = nn.Linear(1, embed_dim)
+        self.embed_state = nn.Linear(obs_dim, embed_dim)
+        self.embed_action = nn.Linear(act_dim, embed_dim)
+        self.embed_ln = nn.LayerNorm(embed_dim)
+        self.drop = nn.Dropout(dropout)
+        self.blocks = nn.ModuleList([Block(embed_dim, num_heads, dropout) for _ in range(num_layers)])
+        self.ln_f = nn.LayerNorm(embed_dim)
+        self.predict_action = nn.Linear(embed_dim, act_dim)
+        for name, p in self.blocks.named_parameters():  # GPT-2's init of the transformer (HF GPT2Model)
+            if name.endswith("bias"):
+                nn.init.zeros_(p)
+            elif p.dim() == 2:
+                std = 0.02 / np.sqrt(2 * num_layers) if name.endswith(("proj.weight", "mlp.2.weight")) else 0.02
+                nn.init.normal_(p, std=std)
+        self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
+        self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
+        self.register_buffer("act_scale", torch.as_tensor((act_high - act_low) / 2, dtype=torch.float32))
+        self.register_buffer("act_bias", torch.as_tensor((act_high + act_low) / 2, dtype=torch.float32))
+
+    def forward(self, returns_to_go, states, actions, timesteps):
+        # (B, T, 1), (B, T, obs_dim), (B, T, act_dim), (B, T) -> (B, T, act_dim)
+        B, T = timesteps.shape
+        time_emb = self.embed_timestep(timesteps.clamp(max=self.max_ep_len - 1))  # (B, T, C)
+        states = (states - self.obs_mean) / self.obs_std
+        tokens = torch.stack([self.embed_return(returns_to_go), self.embed_state(states), self.embed_action(actions)], dim=2)
+        tokens = (tokens + time_emb[:, :, None]).reshape(B, 3 * T, -1)  # (B, 3T, C): R̂_1, s_1, a_1, R̂_2, ...
+        x = self.drop(self.embed_ln(tokens))
+        for block in self.blocks:
+            x = block(x)
+        x = self.ln_f(x).reshape(B, T, 3, -1)[:, :, 1]  # (B, T, C): the state tokens
+        return torch.tanh(self.predict_action(x)) * self.act_scale + self.act_bias
+
+
+def action_loss(pred, target, mask):
+    """MSE over the real (mask True) positions of (B, K, act_dim) predictions, in fp32."""
+    return ((pred.float() - target) ** 2)[mask].mean()
+
+
+@torch.no_grad()
+def evaluate(model, envs, data, num_episodes, seed, target_return, rtg_scale, context_len, device, precision="fp32"):
+    """Play episodes seeded seed, seed+1, ... (the first `num_episodes` started, in rounds of
+    envs.num_envs) conditioned on `target_return`; returns each episode's env return and score.
+
+    Every env keeps its own window of its last K (R̂, s, a) and its own timestep; one forward pass
+    per step acts for all of them. The current step's action slot is a placeholder the causal
+    model cannot see from the state token. On sparsified D4RL the task pays nothing until the end,
+    so the target stays constant (the reference code's "delayed" mode); on robomimic the env's
+    sparse reward is subtracted.
+    """
+    model.eval()
+    subtract_rewards = data.benchmark == "robomimic"
+    K = context_len
+    returns, scores = [], []
+    for first in range(0, num_episodes, envs.num_envs):
+        seeds = list(range(seed + first, seed + min(first + envs.num_envs, num_episodes)))
+        n = len(seeds)
+        obs, done = envs.reset(seeds), np.zeros(n, dtype=bool)
+        rtg = torch.zeros(n, K, 1, device=device)  # newest step last
+        states = torch.zeros(n, K, data.obs_dim, device=device)
+        actions = torch.zeros(n, K, data.act_dim, device=device)
+        timesteps = torch.zeros(n, K, dtype=torch.long, device=device)
+        target = torch.full((n,), target_return / rtg_scale, device=device)
+        t = 0  # the envs of a round start together: a live env's timestep is t
+        while not done.all():
+            rtg, states, actions, timesteps = (x.roll(-1, dims=1) for x in (rtg, states, actions, timesteps))
+            rtg[:, -1, 0], states[:, -1], actions[:, -1], timesteps[:, -1] = target, torch.as_tensor(obs, device=device), 0.0, t
+            T = min(t + 1, K)  # steps played so far, up to K
+            live = torch.as_tensor(np.flatnonzero(~done), device=device)  # finished envs are not computed
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+                actions[live, -1] = model(rtg[live, -T:], states[live, -T:], actions[live, -T:], timesteps[live, -T:])[:, -1].float()
+            obs, reward, done = envs.step(actions[:, -1].cpu().numpy())
+            if subtract_rewards:
+                target -= torch.as_tensor(reward, dtype=torch.float32, device=device) / rtg_scale
+            t += 1
+        returns.append(envs.returns.copy())
+        scores.append(data.score(envs.returns, envs.successes))
+    model.train()
+    return np.concatenate(returns), np.concatenate(scores)
+
+
+def save_atomic(path: Path, write) -> None:
+    """Write through a temporary file and rename, so a kill never leaves half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def main(args: Args):
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    device = torch.device(args.device)
+
+    # Data: sparse-reward trajectories (common.py) -> tensors on the device
+    data = common.load_dataset(args.dataset, env=args.env)
+    algo = Path(__file__).stem
+    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}__s{args.seed}")
+    checkpoint_path = run_dir / "checkpoint.pt"
+    if (run_dir / "summary.json").exists() and args.resume:
+        print(f"{run_dir} is finished already (summary.json exists)")
+        return json.loads((run_dir / "summary.json").read_text())
+    if checkpoint_path.exists() and not args.resume:
+        sys.exit(f"error: {run_dir} holds a run already: pass --resume to continue it, or delete the folder")
+    d4rl = data.benchmark == "d4rl"
+    K = args.context_len or (20 if d4rl else 1)
+    rtg_scale = args.rtg_scale or (1000.0 if d4rl else 1.0)
+    family = data.env_id.split("-")[0]
+    targets = list(args.target_return or [D4RL_TARGET_RETURNS[family] if d4rl else ROBOMIMIC_TARGET_RETURN])
+    normalize = args.normalize_states if args.normalize_states is not None else d4rl
+    obs_mean = data.observations.mean(0) if normalize else np.zeros(data.obs_dim)
+    obs_std = data.observations.std(0) + 1e-3 if normalize else np.ones(data.obs_dim)
+    print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
+    data = data.select(keep_best_trajectories(data, args.top_percent))
+    print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")
+    rtg, observations, actions, timesteps, traj_end = trajectory_tensors(data, rtg_scale, device)
+
+    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)))
+    act_space = envs.envs[0].action_space
+    model = DecisionTransformer(
+        data.obs_dim, data.act_dim, args.embed_dim, args.num_layers, args.num_heads, args.dropout, args.max_ep_len,
+        obs_mean, obs_std, act_space.low, act_space.high,
+    ).to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / max(args.warmup_steps, 1), 1.0))
+    generator = torch.Generator(device=device).manual_seed(args.seed)
+    params = sum(p.numel() for p in model.parameters())
+    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")  # noqa: E731
+
+    # State of the run: everything a resumed run needs to continue exactly (dropout draws from torch's global RNG)
+    start_epoch, evals, clock = 0, [], {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
+    wandb_id = None
+    if args.resume and checkpoint_path.exists():
+        ckpt = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        generator.set_state(ckpt["generator"].cpu())
+        torch.set_rng_state(ckpt["torch_rng"].cpu())
+        if device.type == "cuda":
+            torch.cuda.set_rng_state(ckpt["cuda_rng"].cpu(), device)
+        start_epoch, evals, clock, wandb_id = ckpt["epoch"], ckpt["evals"], ckpt["clock"], ckpt["wandb_id"]
+        print(f"resuming {run_dir} after epoch {start_epoch}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
+              "num_transitions": len(data.observations), "normalize_states": normalize, "context_len": K,
+              "rtg_scale": rtg_scale, "target_return": targets}
+    save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
+    if args.track:
+        import wandb
+
+        wandb_id = wandb_id or wandb.util.generate_id()
+        wandb.init(project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir)
+
+    started, wall_before = time.perf_counter(), clock["wall_s"]
+
+    def wall_s():  # seconds of training and evaluation, summed over resumed sessions
+        return wall_before + time.perf_counter() - started
+
+    per_target = [f"{key}@{target:g}" for target in targets for key in ("return_mean", "score")] if len(targets) > 1 else []
+
+    def log_eval(epoch, num_episodes):
+        t0 = time.perf_counter()
+        results = [evaluate(model, envs, data, num_episodes, 10_000 * args.seed, target, rtg_scale, K, device, args.precision)
+                   for target in targets]
+        clock["eval_s"] += time.perf_counter() - t0
+        (returns, scores) = results[0]
+        row = {"epoch": epoch, "step": epoch * args.steps_per_epoch, "wall_s": round(wall_s(), 3),
+               "return_mean": returns.mean(), "return_std": returns.std(), "score": scores.mean()}
+        if per_target:
+            for target, (returns, scores) in zip(targets, results):
+                row[f"return_mean@{target:g}"], row[f"score@{target:g}"] = returns.mean(), scores.mean()
+        evals.append(row)
+        if args.track:
+            wandb.log({"charts/score": row["score"], "charts/return_mean": row["return_mean"],
+                       **{f"charts/{key}": row[key] for key in per_target}}, step=row["step"])
+        return row
+
+    def write_evals(path):
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["epoch", "step", "wall_s", "return_mean", "return_std", "score", *per_target])
+            writer.writeheader()
+            writer.writerows(evals)
+
+    # Training loop
+    bar = tqdm(total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}")
+    for epoch in range(start_epoch + 1, args.epochs + 1):
+        epoch_start = time.perf_counter()
+        losses = torch.empty(args.steps_per_epoch, device=device)
+        for step in range(args.steps_per_epoch):
+            rows, mask = sample_windows(traj_end, K, args.batch_size, generator)  # (B, K) each
+            with autocast():
+                pred = model(rtg[rows], observations[rows], actions[rows], timesteps[rows])
+            loss = action_loss(pred, actions[rows], mask)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            losses[step] = loss.detach()
+        bad = torch.nonzero(~torch.isfinite(losses))
+        if len(bad):  # checked once per epoch so the GPU is not synchronized every step
+            bad_step = (epoch - 1) * args.steps_per_epoch + int(bad[0]) + 1
+            kept = f"the last good checkpoint is {checkpoint_path}" if checkpoint_path.exists() else "no checkpoint was written yet"
+            sys.exit(f"error: the loss became {losses[bad[0]].item()} at gradient step {bad_step}; {kept}")
+        clock["train_s"] += time.perf_counter() - epoch_start
+        bar.update(args.steps_per_epoch)
+        bar.set_postfix(loss=f"{losses.mean().item():.4f}")
+        if args.track:
+            wandb.log({"losses/action_loss": losses.mean().item(), "charts/learning_rate": scheduler.get_last_lr()[0],
+                       "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"]}, step=epoch * args.steps_per_epoch)
+
+        if epoch % args.eval_every == 0 or epoch == args.epochs:
+            row = log_eval(epoch, args.final_eval_episodes if epoch == args.epochs else args.eval_episodes)
+            clock["wall_s"] = wall_s()
+            bar.write(f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}")
+            save_atomic(run_dir / "evals.csv", write_evals)
+            ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                    "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
+                    "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+                    "epoch": epoch, "evals": evals, "clock": clock, "wandb_id": wandb_id}
+            save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
+    bar.close()
+    envs.close()
+
+    summary = {
+        "algo": algo, "dataset": data.name, "seed": args.seed,
+        "best_score": max(r["score"] for r in evals), "final_score": evals[-1]["score"],
+        "final_return_mean": evals[-1]["return_mean"], "params": params,
+        "train_seconds": clock["train_s"], "eval_seconds": clock["eval_s"],
+        "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(clock["train_s"], 1e-9),
+        "num_trajectories": data.num_trajectories, "num_transitions": len(data.observations),
+        "precision": args.precision, "context_len": K, "target_return": targets,
+        **{f"final_{key}": evals[-1][key] for key in per_target},
+    }
+    save_atomic(run_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+    if args.track:
+        wandb.summary.update(summary)
+        wandb.finish()
+    print(f"best score {summary['best_score']:.3f}, final score {summary['final_score']:.3f} -> {run_dir}")
+    return summary
+
+
+if __name__ == "__main__":
+    cli_args = tyro.cli(Args)
+    try:
+        main(cli_args)
+    except common.DatasetError as err:
+        sys.exit(f"error: {err}")

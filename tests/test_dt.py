@@ -1,0 +1,360 @@
+"""DT and FDT (algos/dt.py, algos/fdt.py): the model's causality and padding, the returns-to-go and
+windows, batched evaluation, and tiny end-to-end runs on the D4RL and robomimic fixtures."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "algos"))
+import common  # noqa: E402
+import dt  # noqa: E402
+import fdt  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on busy shared cores, two threads make the tiny ops here many times slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def make_model(obs_dim=11, act_dim=3, seed=0, **kwargs):
+    torch.manual_seed(seed)
+    config = dict(embed_dim=32, num_layers=2, num_heads=2, dropout=0.1, max_ep_len=1000) | kwargs
+    return dt.DecisionTransformer(
+        obs_dim, act_dim, config["embed_dim"], config["num_layers"], config["num_heads"], config["dropout"],
+        config["max_ep_len"], np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim),
+    )
+
+
+def random_inputs(B=3, T=6, obs_dim=11, act_dim=3, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(B, T, 1, generator=g), torch.randn(B, T, obs_dim, generator=g),
+            torch.rand(B, T, act_dim, generator=g) * 2 - 1, torch.randint(0, 1000, (B, T), generator=g)]
+
+
+def tiny_args(module, dataset, run_dir, **kwargs):
+    base = dict(dataset=str(dataset), epochs=2, steps_per_epoch=3, batch_size=8, eval_episodes=2,
+                final_eval_episodes=2, eval_envs=2, run_dir=str(run_dir), device="cpu")
+    return module.Args(**(base | kwargs))
+
+
+def read_evals(run_dir):
+    with open(Path(run_dir) / "evals.csv") as f:
+        return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
+
+
+def weights(run_dir):
+    return torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)["model"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Model
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("t0", [0, 2, 5])
+def test_future_tokens_do_not_change_earlier_predictions(t0):
+    model = make_model().eval()
+    inputs = random_inputs()
+    with torch.no_grad():
+        before = model(*inputs)
+        changed = [x.clone() for x in inputs]
+        for x in changed:  # every token from timestep t0 on
+            x[:, t0:] = torch.randint(1, 999, x[:, t0:].shape) if x.dtype == torch.long else torch.randn_like(x[:, t0:]) * 5
+        after = model(*changed)
+        only_action = [x.clone() for x in inputs]
+        only_action[2][:, t0] = -only_action[2][:, t0]  # a_t0 comes after s_t0: it cannot change the action predicted at t0
+        after_action = model(*only_action)
+    torch.testing.assert_close(after[:, :t0], before[:, :t0], rtol=0, atol=1e-6)
+    torch.testing.assert_close(after_action[:, : t0 + 1], before[:, : t0 + 1], rtol=0, atol=1e-6)
+    assert not torch.allclose(after[:, t0], before[:, t0])  # the test can see a change where there is one
+
+
+def test_padded_positions_do_not_change_the_loss():
+    model = make_model().eval()
+    rtg, states, actions, timesteps = random_inputs(B=4, T=8)
+    mask = torch.ones(4, 8, dtype=torch.bool)
+    mask[0, 3:], mask[2, 1:], mask[3, 7:] = False, False, False  # right padding, as sample_windows makes
+    with torch.no_grad():
+        loss = dt.action_loss(model(rtg, states, actions, timesteps), actions, mask)
+        pad = ~mask
+        noisy = [x.clone() for x in (rtg, states, actions, timesteps)]
+        for x in noisy:
+            x[pad] = torch.randint(0, 999, x[pad].shape) if x.dtype == torch.long else torch.randn_like(x[pad]) * 10
+        noisy_loss = dt.action_loss(model(*noisy), noisy[2], mask)
+    assert noisy_loss.item() == pytest.approx(loss.item(), rel=1e-6)
+
+
+def test_actions_are_squashed_into_the_action_box():
+    model = make_model(act_dim=2).eval()
+    model.act_scale.copy_(torch.tensor([2.0, 0.5]))
+    model.act_bias.copy_(torch.tensor([1.0, 0.0]))
+    rtg, states, actions, timesteps = random_inputs(act_dim=2)
+    with torch.no_grad():
+        pred = model(rtg * 100, states * 100, actions, timesteps)
+    assert (pred[..., 0] >= -1).all() and (pred[..., 0] <= 3).all()
+    assert (pred[..., 1].abs() <= 0.5).all()
+
+
+def test_parameter_count_of_the_papers_config():
+    model = make_model(embed_dim=128, num_layers=3, num_heads=1)
+    blocks = sum(p.numel() for p in model.blocks.parameters())
+    assert blocks == 3 * (2 * 256 + 128 * 384 + 384 + 128 * 128 + 128 + 128 * 512 + 512 + 512 * 128 + 128)
+    assert sum(p.numel() for p in model.parameters()) == 726_019  # Hopper: obs 11, act 3
+
+
+# ---------------------------------------------------------------------------------------------
+# Returns-to-go and windows
+# ---------------------------------------------------------------------------------------------
+
+
+def test_returns_to_go_of_sparsified_d4rl_are_the_trajectory_return(d4rl_file):
+    data = common.load_dataset(str(d4rl_file))
+    rtg = dt.returns_to_go(data)
+    np.testing.assert_array_equal(rtg, np.repeat(data.traj_returns, data.traj_lengths))
+
+
+def test_returns_to_go_of_sparse_robomimic_are_success(robomimic_file):
+    data = common.load_dataset(str(robomimic_file))
+    np.testing.assert_array_equal(dt.returns_to_go(data), np.repeat(data.traj_returns, data.traj_lengths))
+    assert set(data.traj_returns) == {0.0, 1.0}
+
+
+def test_returns_to_go_count_down_with_dense_rewards():
+    data = SimpleNamespace(rewards=np.array([1.0, 2, 3, 10, 20]), traj_starts=np.array([0, 3]), traj_lengths=np.array([3, 2]))
+    np.testing.assert_allclose(dt.returns_to_go(data), [6, 5, 3, 30, 20])
+
+
+def test_windows_stay_inside_one_trajectory(d4rl_file):
+    data = common.load_dataset(str(d4rl_file))
+    rtg, obs, actions, timesteps, traj_end = dt.trajectory_tensors(data, 1000.0, "cpu")
+    rows, mask = dt.sample_windows(traj_end, 20, 4096, torch.Generator().manual_seed(0))
+    traj = torch.as_tensor(np.repeat(np.arange(data.num_trajectories), data.traj_lengths))
+    assert (traj[rows] == traj[rows[:, :1]]).all()  # padding repeats the last row of the same trajectory
+    assert (rows[:, 1:] - rows[:, :-1] == mask[:, 1:].long()).all()  # consecutive rows while real
+    assert (mask[:, :-1] >= mask[:, 1:]).all() and mask[:, 0].all()  # real first, padding after
+    assert (~mask).any() and mask.all(1).any()
+    # a uniform first row = trajectory drawn proportionally to its length, start uniform inside it
+    counts = np.bincount(traj[rows[:, 0]].numpy(), minlength=data.num_trajectories) / 4096
+    np.testing.assert_allclose(counts, data.traj_lengths / data.traj_lengths.sum(), atol=0.03)
+    assert timesteps[torch.as_tensor(data.traj_starts)].eq(0).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation
+# ---------------------------------------------------------------------------------------------
+
+
+class RecordActions(gym.Wrapper):
+    """Keeps the actions of every episode it plays, in order."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.episodes = []
+
+    def reset(self, **kwargs):
+        self.episodes.append([])
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        self.episodes[-1].append(np.array(action))
+        return self.env.step(action)
+
+
+def test_batched_evaluation_acts_as_one_env_at_a_time(d4rl_file):
+    data = common.load_dataset(str(d4rl_file))
+    model = make_model(embed_dim=64, num_layers=2, num_heads=1)
+    played = {}
+    for num_envs in (3, 1):  # 3 episodes in one round of 3 envs, or in 3 rounds of 1 env
+        envs = common.BatchedEnvs([RecordActions(data.make_env()) for _ in range(num_envs)])
+        returns, _ = dt.evaluate(model, envs, data, 3, seed=7, target_return=3600, rtg_scale=1000, context_len=5,
+                                 device=torch.device("cpu"))
+        played[num_envs] = returns, [episode for env in envs.envs for episode in env.episodes]
+    (returns_batched, batched), (returns_alone, alone) = played[3], played[1]
+    assert [len(a) for a in batched] == [len(a) for a in alone] and min(len(a) for a in batched) > 5
+    for a, b in zip(batched, alone):
+        np.testing.assert_allclose(np.stack(a), np.stack(b), atol=1e-5)
+    np.testing.assert_allclose(returns_batched, returns_alone, rtol=1e-5)
+
+
+class ScriptedEnv(gym.Env):
+    """obs = [timestep], reward 1 at step 2, episode of `length` steps (terminated)."""
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float32)
+    action_space = gym.spaces.Box(-1, 1, (1,), np.float32)
+
+    def __init__(self, length):
+        self.length = length
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.full(1, self.t, np.float32), float(self.t == 2), self.t >= self.length, False, {"success": self.t == 2}
+
+
+class RecordInputs(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def forward(self, rtg, states, actions, timesteps):
+        self.seen.append((rtg[..., 0].clone(), states[..., 0].clone(), timesteps.clone()))
+        return torch.zeros(*timesteps.shape, 1)
+
+
+@pytest.mark.parametrize("benchmark", ["d4rl", "robomimic"])
+def test_evaluation_windows_and_target_return(benchmark):
+    data = SimpleNamespace(benchmark=benchmark, obs_dim=1, act_dim=1, score=lambda r, s: np.asarray(r))
+    envs = common.BatchedEnvs([ScriptedEnv(4), ScriptedEnv(5)])
+    model = RecordInputs()
+    returns, _ = dt.evaluate(model, envs, data, 2, 0, target_return=3.0, rtg_scale=2.0, context_len=3, device=torch.device("cpu"))
+    np.testing.assert_array_equal(returns, [1, 1])
+    assert [len(s[2][0]) for s in model.seen] == [1, 2, 3, 3, 3]  # the last min(t + 1, K) steps
+    assert [len(s[2]) for s in model.seen] == [2, 2, 2, 2, 1]  # a finished env is not computed
+    rtg, states, timesteps = model.seen[3]
+    np.testing.assert_array_equal(timesteps[0], [1, 2, 3])
+    np.testing.assert_array_equal(states[0], [1, 2, 3])
+    # D4RL ("delayed"): the target stays; robomimic: the env's reward (1 at step 2) is subtracted
+    expected = [1.5, 1.5, 1.5] if benchmark == "d4rl" else [1.5, 1.0, 1.0]
+    np.testing.assert_allclose(rtg[0], expected)
+
+
+# ---------------------------------------------------------------------------------------------
+# End to end
+# ---------------------------------------------------------------------------------------------
+
+SUMMARY_KEYS = {"best_score", "final_score", "final_return_mean", "params", "train_seconds", "eval_seconds",
+                "grad_steps_per_s", "num_trajectories", "num_transitions", "precision", "context_len", "target_return"}
+
+
+def check_run(run_dir, summary):
+    run_dir = Path(run_dir)
+    for name in ("config.json", "evals.csv", "summary.json", "checkpoint.pt"):
+        assert (run_dir / name).exists(), name
+    assert SUMMARY_KEYS <= set(summary)
+    assert json.loads((run_dir / "summary.json").read_text()) == summary
+    with open(run_dir / "evals.csv") as f:
+        header = next(csv.reader(f))
+    assert header[:6] == ["epoch", "step", "wall_s", "return_mean", "return_std", "score"]
+    assert np.isfinite(summary["final_score"]) and summary["grad_steps_per_s"] > 0
+
+
+@pytest.mark.parametrize("module", [dt, fdt], ids=["dt", "fdt"])
+def test_tiny_run_d4rl(module, d4rl_file, tmp_path):
+    summary = module.main(tiny_args(module, d4rl_file, tmp_path / "run"))
+    check_run(tmp_path / "run", summary)
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["context_len"] == 20 and config["rtg_scale"] == 1000 and config["target_return"] == [3600]
+    assert summary["num_trajectories"] == (17 if module is dt else 2)  # fdt: ceil(10% of 17)
+
+
+@pytest.mark.parametrize("module", [dt, fdt], ids=["dt", "fdt"])
+def test_tiny_run_robomimic(module, robomimic_file, tmp_path):
+    args = tiny_args(module, robomimic_file, tmp_path / "run", eval_episodes=1, final_eval_episodes=1, eval_envs=1)
+    summary = module.main(args)
+    check_run(tmp_path / "run", summary)
+    assert summary["context_len"] == 1 and summary["target_return"] == [1.0]
+    assert summary["num_trajectories"] == (6 if module is dt else 4)  # fdt: the successful demos
+    assert 0 <= summary["final_score"] <= 1
+
+
+def test_bf16_and_several_targets(d4rl_file, tmp_path):
+    args = tiny_args(dt, d4rl_file, tmp_path / "run", precision="bf16", target_return=(3600.0, 1800.0), epochs=1)
+    summary = dt.main(args)
+    check_run(tmp_path / "run", summary)
+    (row,) = read_evals(tmp_path / "run")
+    assert {"return_mean@3600", "score@3600", "return_mean@1800", "score@1800"} <= set(row)
+    assert row["score"] == row["score@3600"] and summary["final_score@1800"] == pytest.approx(float(row["score@1800"]))
+    assert summary["precision"] == "bf16"
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(d4rl_file, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("dt") / "run"
+    dt.main(tiny_args(dt, d4rl_file, run_dir, epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1, final_eval_episodes=1))
+    return run_dir
+
+
+def test_same_seed_same_run(uninterrupted, d4rl_file, tmp_path):
+    dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1, final_eval_episodes=1))
+    assert read_evals(tmp_path / "run") == read_evals(uninterrupted)
+    for key, value in weights(uninterrupted).items():
+        assert torch.equal(weights(tmp_path / "run")[key], value), key
+
+
+def test_resume_equals_uninterrupted(uninterrupted, d4rl_file, tmp_path, monkeypatch):
+    args = tiny_args(dt, d4rl_file, tmp_path / "run", epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1, final_eval_episodes=1)
+    save_atomic = dt.save_atomic
+
+    class Killed(Exception):
+        pass
+
+    def save_then_die(path, write):  # the run is killed right after its first checkpoint
+        save_atomic(path, write)
+        if path.name == "checkpoint.pt":
+            raise Killed
+
+    monkeypatch.setattr(dt, "save_atomic", save_then_die)
+    with pytest.raises(Killed):
+        dt.main(args)
+    assert len(read_evals(tmp_path / "run")) == 1
+    monkeypatch.setattr(dt, "save_atomic", save_atomic)
+    with pytest.raises(SystemExit, match="--resume"):
+        dt.main(args)
+    args.resume = True
+    dt.main(args)
+    assert read_evals(tmp_path / "run") == read_evals(uninterrupted)
+    for key, value in weights(uninterrupted).items():
+        assert torch.equal(weights(tmp_path / "run")[key], value), key
+
+
+def test_nan_loss_exits_naming_the_step(d4rl_file, tmp_path, monkeypatch):
+    action_loss, calls = dt.action_loss, []
+
+    def nan_at_step_5(*args):
+        calls.append(1)
+        return action_loss(*args) * (float("nan") if len(calls) == 5 else 1.0)
+
+    monkeypatch.setattr(dt, "action_loss", nan_at_step_5)
+    with pytest.raises(SystemExit, match="loss became nan at gradient step 5; no checkpoint was written yet"):
+        dt.main(tiny_args(dt, d4rl_file, tmp_path / "run"))  # 3 steps per epoch: step 5 is in epoch 2
+
+
+def test_dataset_error_is_one_line(tmp_path):
+    result = subprocess.run([sys.executable, str(ROOT / "algos" / "dt.py"), "--dataset", str(tmp_path / "missing.hdf5")],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines()[-1] == f"error: no such file: {tmp_path / 'missing.hdf5'}"
+    assert "Traceback" not in result.stderr
+
+
+def test_fdt_is_dt_plus_the_fbc_filter():
+    """`diff algos/dt.py algos/fdt.py` shows only the module docstring and fbc.py's filter."""
+    dt_src, fdt_src, fbc_src = ((ROOT / "algos" / f).read_text() for f in ("dt.py", "fdt.py", "fbc.py"))
+    start = fbc_src.index("def keep_best_trajectories")
+    pieces = [
+        fbc_src[start : fbc_src.index("\n\n\n", start) + 3],
+        '    top_percent: float = 10.0\n    """D4RL: keep the trajectories whose final return is in this top percentage"""\n',
+        "    data = data.select(keep_best_trajectories(data, args.top_percent))\n"
+        '    print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")\n',
+    ]
+    body = fdt_src.split('"""', 2)[2]
+    for piece in pieces:
+        assert piece in fbc_src and body.count(piece) == 1
+        body = body.replace(piece, "")
+    assert body == dt_src.split('"""', 2)[2]
