@@ -339,8 +339,8 @@ def main(args: Args):
     if args.track:
         import wandb
 
-        wandb_id = wandb_id or wandb.util.generate_id()
         wandb.init(project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir)
+        wandb_id = wandb.run.id  # kept in the checkpoint so a resumed run logs to the same wandb run
 
     started, wall_before = time.perf_counter(), clock["wall_s"]
 

@@ -38,7 +38,6 @@ def bare_loop_steps_per_s(actor, obs, act, batch_size, steps):
 
 
 def main(path):
-    torch.set_num_threads(torch.get_num_threads())
     data = common.load_dataset(path)
     args = bc.Args(dataset=path, device="cpu", epochs=3, steps_per_epoch=1000, eval_every=10**9,
                    final_eval_episodes=1, eval_envs=1)

@@ -358,3 +358,11 @@ def test_fdt_is_dt_plus_the_fbc_filter():
         assert piece in fbc_src and body.count(piece) == 1
         body = body.replace(piece, "")
     assert body == dt_src.split('"""', 2)[2]
+
+
+def test_track_logs_to_wandb_offline(d4rl_file, tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", epochs=1, track=True))
+    runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
