@@ -221,7 +221,8 @@ def main(args: Args):
             loss = F.mse_loss(actor(observations[idx]), actions[idx])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(actor.parameters(), args.grad_clip)
+            # foreach pays off on GPU; on CPU, for six small tensors, the plain loop is twice as fast
+            nn.utils.clip_grad_norm_(actor.parameters(), args.grad_clip, foreach=device.type == "cuda")
             optimizer.step()
             losses[step] = loss.detach()
         scheduler.step()
