@@ -8,6 +8,7 @@ fixtures in conftest.py are made with them).
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 from pathlib import Path
@@ -230,3 +231,23 @@ def make_lift_file(path: Path, num_demos: int = 6, steps: int = 15, seed: int = 
         ))
     env.close()
     return write_robomimic(path, demos, LIFT_ENV_ARGS_JSON)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading a run folder
+# ---------------------------------------------------------------------------------------------
+
+EVAL_COLUMNS = ["epoch", "step", "wall_s", "return_mean", "return_std", "score"]
+
+
+def read_evals(run_dir) -> list[dict]:
+    """The rows of a run's evals.csv, checking its documented columns."""
+    with open(Path(run_dir) / "evals.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows and list(rows[0]) == EVAL_COLUMNS
+    return rows
+
+
+def numbers(rows) -> list[dict]:
+    """evals.csv rows without the wall-clock column (what must repeat exactly)."""
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]

@@ -1,6 +1,5 @@
 """bc.py and fbc.py end to end in the real simulators, the filter, resume, determinism, NaN guard."""
 
-import csv
 import json
 import os
 import signal
@@ -16,10 +15,9 @@ import torch
 import bc
 import common
 import fbc
-from fixtures import d4rl_arrays, write_d4rl
+from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
 
 ROOT = Path(__file__).resolve().parents[1]
-EVAL_COLUMNS = ["epoch", "step", "wall_s", "return_mean", "return_std", "score"]
 SUMMARY_KEYS = {"best_score", "final_score", "params", "train_seconds", "eval_seconds", "grad_steps_per_s"}
 
 
@@ -29,18 +27,6 @@ def tiny(module, dataset, run_dir, **overrides):
                   batch_size=16, hidden_dim=32, eval_every=1, eval_episodes=2, final_eval_episodes=3, eval_envs=2)
     fields.update(overrides)
     return module.Args(**fields)
-
-
-def read_evals(run_dir):
-    with open(Path(run_dir) / "evals.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert rows and list(rows[0]) == EVAL_COLUMNS
-    return rows
-
-
-def numbers(rows):
-    """evals.csv without the wall-clock column."""
-    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
 
 
 @pytest.mark.parametrize("module", [bc, fbc])

@@ -1,6 +1,5 @@
 """cql.py end to end in the real simulators, the conservative penalty, resume, determinism, NaN guard."""
 
-import csv
 import json
 import os
 import signal
@@ -16,10 +15,9 @@ import tyro
 
 import common
 import cql
-from fixtures import d4rl_arrays, write_d4rl
+from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
 
 ROOT = Path(__file__).resolve().parents[1]
-EVAL_COLUMNS = ["epoch", "step", "wall_s", "return_mean", "return_std", "score"]
 SUMMARY_KEYS = {"best_score", "final_score", "final_return_mean", "params", "train_seconds", "eval_seconds",
                 "grad_steps_per_s", "num_trajectories", "num_transitions"}
 SMALL_NETS = dict(actor_hidden_dims=(32, 32), critic_hidden_dims=(32, 32))
@@ -40,18 +38,6 @@ def tiny(dataset, run_dir, **overrides):
                   batch_size=32, eval_every=1, eval_episodes=2, final_eval_episodes=2, eval_envs=2, **SMALL_NETS)
     fields.update(overrides)
     return cql.Args(**fields)
-
-
-def read_evals(run_dir):
-    with open(Path(run_dir) / "evals.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert rows and list(rows[0]) == EVAL_COLUMNS
-    return rows
-
-
-def numbers(rows):
-    """evals.csv without the wall-clock column."""
-    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
 
 
 def test_d4rl_end_to_end_in_hopper(d4rl_file, tmp_path):
