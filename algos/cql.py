@@ -211,10 +211,11 @@ class CQL:
         self.target_critic.requires_grad_(False)
         self.log_alpha = torch.zeros((), device=device, requires_grad=True)  # SAC entropy temperature
         self.log_alpha_prime = torch.ones((), device=device, requires_grad=True)  # Lagrange multiplier
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr)
-        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=args.qf_lr)
-        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.policy_lr)
-        self.alpha_prime_optimizer = torch.optim.Adam([self.log_alpha_prime], lr=args.qf_lr)
+        # fused: each update in one kernel (the default runs several per parameter tensor)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr, fused=True)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=args.qf_lr, fused=True)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.policy_lr, fused=True)
+        self.alpha_prime_optimizer = torch.optim.Adam([self.log_alpha_prime], lr=args.qf_lr, fused=True)
         self.target_entropy = -float(act_dim)
         # log-density of a uniform action in the box, for importance sampling
         self.random_density = -float(np.log(act_high - act_low).sum())

@@ -293,7 +293,8 @@ def main(args: Args):
         data.obs_dim, data.act_dim, args.embed_dim, args.num_layers, args.num_heads, args.dropout, args.max_ep_len,
         obs_mean, obs_std, act_space.low, act_space.high,
     ).to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay)
+    # fused: the whole update in one kernel (the default runs several per parameter tensor)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / max(args.warmup_steps, 1), 1.0))
     generator = torch.Generator(device=device).manual_seed(args.seed)
     params = sum(p.numel() for p in model.parameters())

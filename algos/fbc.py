@@ -109,6 +109,16 @@ class Actor(nn.Module):
         return torch.tanh(self.net((obs - self.obs_mean) / self.obs_std)) * self.act_scale + self.act_bias
 
 
+def clip_grad_norm_(module, max_norm):
+    """nn.utils.clip_grad_norm_ written out: scale all gradients together so their L2 norm is at
+    most max_norm. The norm comes from dot products; on a CPU, torch's version (norm kernel and
+    bookkeeping) costs about 3x as much, a tenth of this small MLP's whole step."""
+    norm = torch.stack([p.grad.flatten().dot(p.grad.flatten()) for p in module.parameters()]).sum().sqrt()
+    scale = (max_norm / (norm + 1e-6)).clamp(max=1.0)  # kept a tensor: no GPU synchronization
+    for p in module.parameters():
+        p.grad.mul_(scale)
+
+
 @torch.no_grad()
 def evaluate(actor, envs, data, num_episodes, seed, device):
     """Play episodes seeded seed, seed+1, ... (the first `num_episodes` started, in rounds of
@@ -163,7 +173,8 @@ def main(args: Args):
     actor = Actor(
         data.obs_dim, data.act_dim, args.hidden_dim, args.num_layers, obs_mean, obs_std, act_space.low, act_space.high
     ).to(device)
-    optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay)
+    # fused: the whole update in one kernel, about 1.7x faster per step than the default on a CPU
+    optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(args.lr_decay_epochs), args.lr_decay_factor)
     generator = torch.Generator(device=device).manual_seed(args.seed)
     params = sum(p.numel() for p in actor.parameters())
@@ -216,13 +227,14 @@ def main(args: Args):
     for epoch in range(start_epoch + 1, args.epochs + 1):
         epoch_start = time.perf_counter()
         losses = torch.empty(args.steps_per_epoch, device=device)
+        # the epoch's batch indices in one draw: one random-number call per epoch, not per step
+        batch_idx = torch.randint(len(observations), (args.steps_per_epoch, args.batch_size), device=device, generator=generator)
         for step in range(args.steps_per_epoch):
-            idx = torch.randint(len(observations), (args.batch_size,), device=device, generator=generator)
+            idx = batch_idx[step]
             loss = F.mse_loss(actor(observations[idx]), actions[idx])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            # foreach pays off on GPU; on CPU, for six small tensors, the plain loop is twice as fast
-            nn.utils.clip_grad_norm_(actor.parameters(), args.grad_clip, foreach=device.type == "cuda")
+            clip_grad_norm_(actor, args.grad_clip)
             optimizer.step()
             losses[step] = loss.detach()
         scheduler.step()

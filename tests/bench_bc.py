@@ -25,7 +25,7 @@ DEFAULT = str(Path(__file__).resolve().parents[2] / "shared" / "datasets" / "hop
 
 
 def bare_loop_steps_per_s(actor, obs, act, batch_size, steps):
-    optimizer = torch.optim.Adam(actor.parameters(), lr=1e-4, weight_decay=1e-4)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=1e-4, weight_decay=1e-4, fused=True)  # as bc.py
     idx = torch.randint(len(obs), (steps, batch_size))
     batches = [(obs[i], act[i]) for i in idx]  # pre-made, so the loop is forward/backward/step only
     start = time.perf_counter()
@@ -37,22 +37,24 @@ def bare_loop_steps_per_s(actor, obs, act, batch_size, steps):
     return steps / (time.perf_counter() - start)
 
 
-def main(path):
+def main(path, rounds=20, steps=300):
     data = common.load_dataset(path)
-    args = bc.Args(dataset=path, device="cpu", epochs=3, steps_per_epoch=1000, eval_every=10**9,
+    args = bc.Args(dataset=path, device="cpu", epochs=1, steps_per_epoch=steps, eval_every=10**9,
                    final_eval_episodes=1, eval_envs=1)
     obs, act = torch.as_tensor(data.observations), torch.as_tensor(data.actions)
     space = data.make_env().action_space
-    script, bare = [], []
+    ratios, script, bare = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
-        for repeat in range(3):  # interleaved, so load changes on the machine hit both alike
+        # short rounds that alternate, so a change of load on the machine hits both loops alike
+        for repeat in range(rounds):
             args.run_dir = f"{tmp}/run{repeat}"
             script.append(bc.main(args)["grad_steps_per_s"])
             actor = bc.Actor(data.obs_dim, data.act_dim, args.hidden_dim, args.num_layers,
                              data.observations.mean(0), data.observations.std(0) + 1e-3, space.low, space.high)
-            bare.append(bare_loop_steps_per_s(actor, obs, act, args.batch_size, 3000))
-    s, b = np.median(script), np.median(bare)
-    print(f"\ntraining: bc.py {s:.0f} grad steps/s, bare loop {b:.0f} grad steps/s, ratio {s / b:.3f} (target >= 0.9)")
+            bare.append(bare_loop_steps_per_s(actor, obs, act, args.batch_size, steps))
+            ratios.append(script[-1] / bare[-1])
+    print(f"\ntraining: bc.py {np.median(script):.0f} grad steps/s, bare loop {np.median(bare):.0f} grad steps/s; "
+          f"ratio per round: median {np.median(ratios):.3f}, range {min(ratios):.3f}-{max(ratios):.3f} (target >= 0.9)")
 
     envs = data.make_envs(50)
     actor.eval()

@@ -62,7 +62,7 @@ def steps_per_s(model, tensors, K, batch_size, precision, steps, device):
     """Full dt.py training steps per wall-clock second and per CPU second of this process (after one
     untimed step); on a shared machine the second is the steadier."""
     rtg, observations, actions, timesteps, traj_end = tensors
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=1e-4, fused=True)
     generator = torch.Generator(device=device).manual_seed(0)
     model.train()
     for i in range(steps + 1):

@@ -67,6 +67,21 @@ def dataset_with_returns(returns, benchmark="d4rl"):
     )
 
 
+@pytest.mark.parametrize("max_norm", [0.25, 1e6])  # scaled down, and left alone
+def test_clip_matches_torch(max_norm):
+    torch.manual_seed(0)
+    nets = [bc.Actor(11, 3, 64, 2, np.zeros(11), np.ones(11), -np.ones(3), np.ones(3)) for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    obs = torch.randn(32, 11)
+    for net in nets:
+        net(obs).pow(2).sum().backward()
+    bc.clip_grad_norm_(nets[0], max_norm)
+    torch.nn.utils.clip_grad_norm_(nets[1].parameters(), max_norm)
+    for ours, theirs in zip(nets[0].parameters(), nets[1].parameters()):
+        torch.testing.assert_close(ours.grad, theirs.grad)
+    assert torch.nn.utils.get_total_norm([p.grad for p in nets[0].parameters()]) <= max_norm * (1 + 1e-5)
+
+
 def test_filter_keeps_top_ten_percent():
     returns = np.arange(20.0)[::-1]  # 20 trajectories: top 10% = the 2 best (19 and 18)
     keep = fbc.keep_best_trajectories(dataset_with_returns(returns), 10)
