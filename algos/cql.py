@@ -336,6 +336,16 @@ def save_atomic(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
+def bootstrap_stops(data):
+    """(N,) bool: the rows whose Q target does not bootstrap, terminals on a trajectory's last step.
+    A timeout is not one: its next state is still bootstrapped. Neither is a terminal flag inside a
+    trajectory (robomimic marks every success state done): the sparse reward arrives on the
+    trajectory's last step, and a stop before it would keep that reward from propagating."""
+    last_step = np.zeros(len(data.terminals), dtype=bool)
+    last_step[data.traj_starts + data.traj_lengths - 1] = True
+    return data.terminals & last_step
+
+
 def main(args: Args):
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
@@ -363,12 +373,7 @@ def main(args: Args):
     next_observations = to_device((data.next_observations - obs_mean) / obs_std)
     actions = to_device(data.actions)
     rewards = to_device(args.reward_scale * data.rewards + args.reward_bias)  # sparse: nonzero on last steps only
-    # A timeout is not a terminal: its next state is still bootstrapped. Neither is a terminal flag
-    # inside a trajectory (robomimic marks every success state done): the sparse reward arrives on
-    # the trajectory's last step, and a terminal before it would stop that reward from propagating.
-    last_step = np.zeros(len(data.terminals), dtype=bool)
-    last_step[data.traj_starts + data.traj_lengths - 1] = True
-    dones = to_device(data.terminals & last_step)
+    dones = to_device(bootstrap_stops(data))
 
     envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)))
     act_space = envs.envs[0].action_space

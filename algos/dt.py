@@ -138,11 +138,13 @@ class CausalSelfAttention(nn.Module):
         self.proj = nn.Linear(embed_dim, embed_dim)
         self.resid_drop = nn.Dropout(dropout)
 
-    def forward(self, x):  # (B, L, C)
+    def forward(self, x, last_only=False):  # (B, L, C) -> (B, L, C), or (B, 1, C) for the last token only
         B, L, C = x.shape
         q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)  # (B, H, L, C/H)
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0, is_causal=True)
-        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, L, C)))
+        if last_only:  # the last token may attend to every token: no mask
+            q = q[:, :, -1:]
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0, is_causal=not last_only)
+        return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, q.shape[2], C)))
 
 
 class Block(nn.Module):
@@ -157,8 +159,8 @@ class Block(nn.Module):
             nn.Linear(embed_dim, 4 * embed_dim), nn.ReLU(), nn.Linear(4 * embed_dim, embed_dim), nn.Dropout(dropout)
         )
 
-    def forward(self, x):  # (B, L, C)
-        x = x + self.attn(self.ln_1(x))
+    def forward(self, x, last_only=False):  # (B, L, C) -> (B, L, C), or (B, 1, C) for the last token only
+        x = (x[:, -1:] if last_only else x) + self.attn(self.ln_1(x), last_only)
         return x + self.mlp(self.ln_2(x))
 
 
@@ -193,18 +195,32 @@ class DecisionTransformer(nn.Module):
         self.register_buffer("act_scale", torch.as_tensor((act_high - act_low) / 2, dtype=torch.float32))
         self.register_buffer("act_bias", torch.as_tensor((act_high + act_low) / 2, dtype=torch.float32))
 
-    def forward(self, returns_to_go, states, actions, timesteps):
-        # (B, T, 1), (B, T, obs_dim), (B, T, act_dim), (B, T) -> (B, T, act_dim)
+    def embed(self, returns_to_go, states, actions, timesteps):
+        # (B, T, 1), (B, T, obs_dim), (B, T, act_dim), (B, T) -> (B, 3T, C): R̂_1, s_1, a_1, R̂_2, ...
         B, T = timesteps.shape
         time_emb = self.embed_timestep(timesteps.clamp(max=self.max_ep_len - 1))  # (B, T, C)
         states = (states - self.obs_mean) / self.obs_std
         tokens = torch.stack([self.embed_return(returns_to_go), self.embed_state(states), self.embed_action(actions)], dim=2)
-        tokens = (tokens + time_emb[:, :, None]).reshape(B, 3 * T, -1)  # (B, 3T, C): R̂_1, s_1, a_1, R̂_2, ...
-        x = self.drop(self.embed_ln(tokens))
+        return self.drop(self.embed_ln((tokens + time_emb[:, :, None]).reshape(B, 3 * T, -1)))
+
+    def forward(self, returns_to_go, states, actions, timesteps):  # -> (B, T, act_dim): an action per state token
+        x = self.embed(returns_to_go, states, actions, timesteps)
         for block in self.blocks:
             x = block(x)
-        x = self.ln_f(x).reshape(B, T, 3, -1)[:, :, 1]  # (B, T, C): the state tokens
-        return torch.tanh(self.predict_action(x)) * self.act_scale + self.act_bias
+        B, T = timesteps.shape
+        return self.action_head(x.reshape(B, T, 3, -1)[:, :, 1])
+
+    def act(self, returns_to_go, states, actions, timesteps):  # -> (B, act_dim)
+        """forward(...)[:, -1], the action of the last timestep, with a quarter less compute, for
+        evaluation: that action is not known yet, so its token is left out, and the last block
+        computes only the one output that is read, the last state token's."""
+        x = self.embed(returns_to_go, states, actions, timesteps)[:, :-1]  # ends with the last state token
+        for block in self.blocks[:-1]:
+            x = block(x)
+        return self.action_head(self.blocks[-1](x, last_only=True)[:, 0])
+
+    def action_head(self, x):  # (..., C) -> (..., act_dim), squashed into the action box
+        return torch.tanh(self.predict_action(self.ln_f(x))) * self.act_scale + self.act_bias
 
 
 def action_loss(pred, target, mask):
@@ -218,9 +234,9 @@ def evaluate(model, envs, data, num_episodes, seed, target_return, rtg_scale, co
     envs.num_envs) conditioned on `target_return`; returns each episode's env return and score.
 
     Every env keeps its own window of its last K (R̂, s, a) and its own timestep; one forward pass
-    per step acts for all of them. The current step's action slot is a placeholder the causal
-    model cannot see from the state token. On sparsified D4RL the task pays nothing until the end,
-    so the target stays constant (the reference code's "delayed" mode); on robomimic the env's
+    per step acts for all of them. The current step's action slot is a placeholder, which
+    `model.act` leaves out. On sparsified D4RL the task pays nothing until the end, so the target
+    stays constant (the reference code's "delayed" mode); on robomimic the env's
     sparse reward is subtracted.
     """
     model.eval()
@@ -243,7 +259,7 @@ def evaluate(model, envs, data, num_episodes, seed, target_return, rtg_scale, co
             T = min(t + 1, K)  # steps played so far, up to K
             live = torch.as_tensor(np.flatnonzero(~done), device=device)  # finished envs are not computed
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-                actions[live, -1] = model(rtg[live, -T:], states[live, -T:], actions[live, -T:], timesteps[live, -T:])[:, -1].float()
+                actions[live, -1] = model.act(rtg[live, -T:], states[live, -T:], actions[live, -T:], timesteps[live, -T:]).float()
             obs, reward, done = envs.step(actions[:, -1].cpu().numpy())
             if subtract_rewards:
                 target -= torch.as_tensor(reward, dtype=torch.float32, device=device) / rtg_scale

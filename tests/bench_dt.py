@@ -1,6 +1,7 @@
 """Speed of algos/dt.py: gradient steps/s and batched-evaluation speed-up. Prints numbers; asserts nothing.
 
     python tests/bench_dt.py [--dataset PATH] [--device cpu|cuda] [--batch-size 512] [--context-len 20]
+                             [--run-dir runs/dt__hopper_medium_replay__s0]
 
 1. Gradient steps/s at the paper's config (batch 512, K = 20) of the full training step of dt.py
    (window sampling, forward, masked MSE, backward, clip, AdamW) for our model in fp32 and bf16,
@@ -8,10 +9,13 @@
    Each variant is timed `--rounds` times, interleaved, and the median is printed, so that load
    from other processes hits every variant alike.
 2. Wall-clock of `--episodes` evaluation episodes with `--episodes` envs stepping together vs one env
-   at a time (same untrained model, same seeds), in fp32 and bf16.
+   at a time (same model, same seeds), in fp32 and bf16. The model is the trained one of a dt.py or
+   fdt.py run given by `--run-dir`, else an untrained one. Prefer a trained one: an untrained policy
+   falls within a few dozen steps, while the windows are still short and few envs are left to batch.
 """
 
 import argparse
+import json
 import statistics
 import sys
 import time
@@ -48,13 +52,16 @@ class MHABlock(nn.Module):
         return x + self.mlp(self.ln_2(x))
 
 
-def build(data, kind, device):
+def build(data, kind, device, config=None):
+    """The paper's DT (or the model of a run's config.json), untrained."""
+    c = {"embed_dim": 128, "num_layers": 3, "num_heads": 1, "dropout": 0.1, "max_ep_len": 1000, **(config or {})}
     model = dt.DecisionTransformer(
-        data.obs_dim, data.act_dim, 128, 3, 1, 0.1, 1000, data.observations.mean(0), data.observations.std(0) + 1e-3,
+        data.obs_dim, data.act_dim, c["embed_dim"], c["num_layers"], c["num_heads"], c["dropout"], c["max_ep_len"],
+        data.observations.mean(0), data.observations.std(0) + 1e-3,
         -np.ones(data.act_dim, dtype=np.float32), np.ones(data.act_dim, dtype=np.float32),
     )
     if kind == "mha":
-        model.blocks = nn.ModuleList([MHABlock(128, 1, 0.1) for _ in range(3)])
+        model.blocks = nn.ModuleList([MHABlock(c["embed_dim"], c["num_heads"], c["dropout"]) for _ in range(c["num_layers"])])
     return model.to(device)
 
 
@@ -94,14 +101,24 @@ def main():
     parser.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds per variant")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--skip-eval", action="store_true")
+    parser.add_argument("--skip-train", action="store_true")
+    parser.add_argument("--run-dir", help="a dt.py/fdt.py run folder: evaluate its trained model (and use its dataset)")
     args = parser.parse_args()
     device, K = torch.device(args.device), args.context_len
     torch.manual_seed(0)
 
-    data = common.load_dataset(args.dataset)
+    config = json.loads((Path(args.run_dir) / "config.json").read_text()) if args.run_dir else None
+    data = common.load_dataset(config["dataset"], env=config["env"]) if config else common.load_dataset(args.dataset)
     tensors = dt.trajectory_tensors(data, 1000.0 if data.benchmark == "d4rl" else 1.0, device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
     print(f"{data.name} on {name}, batch {args.batch_size}, K {K}, torch {torch.__version__}")
+    if not args.skip_train:
+        train_speed(data, tensors, K, args, device)
+    if not args.skip_eval:
+        eval_speed(data, K, args, config, device)
+
+
+def train_speed(data, tensors, K, args, device):
     variants = [(k, p) for k in ("ours", "mha") for p in ("fp32", "bf16")]
     models = {v: build(data, v[0], device) for v in variants}
     print(f"params: ours {sum(p.numel() for p in models[variants[0]].parameters())}, "
@@ -119,12 +136,19 @@ def main():
               f"ours bf16 / ours fp32: {median['ours', 'bf16'] / median['ours', 'fp32']:.2f}x   "
               f"mha bf16 / mha fp32: {median['mha', 'bf16'] / median['mha', 'fp32']:.2f}x")
 
-    if args.skip_eval:
-        return
+
+def eval_speed(data, K, args, config, device):
     torch.manual_seed(0)
-    model = build(data, "ours", device)  # untrained, so the episodes do not depend on the timing above
-    target = dt.D4RL_TARGET_RETURNS[data.env_id.split("-")[0]] if data.benchmark == "d4rl" else dt.ROBOMIMIC_TARGET_RETURN
-    scale = 1000.0 if data.benchmark == "d4rl" else 1.0
+    model = build(data, "ours", device, config)
+    if config:
+        checkpoint = torch.load(Path(args.run_dir) / "checkpoint.pt", map_location=device, weights_only=False)
+        model.load_state_dict(checkpoint["model"])
+        K, target, scale = config["context_len"], config["target_return"][0], config["rtg_scale"]
+        print(f"evaluation of the trained model of {args.run_dir} (after epoch {checkpoint['epoch']}), K {K}")
+    else:
+        target = dt.D4RL_TARGET_RETURNS[data.env_id.split("-")[0]] if data.benchmark == "d4rl" else dt.ROBOMIMIC_TARGET_RETURN
+        scale = 1000.0 if data.benchmark == "d4rl" else 1.0
+        print("evaluation of an untrained model (pass --run-dir for a trained one)")
     for precision in ("fp32", "bf16"):
         wall = {}
         for num_envs in (args.episodes, 1):

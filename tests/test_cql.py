@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -73,6 +74,21 @@ def test_robomimic_end_to_end_in_lift(robomimic_file, tmp_path):
     assert (config["cql_lagrange"], config["cql_target_action_gap"]) == (True, 5.0)
     ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert ckpt["agent"]["log_alpha_prime"] != 1.0  # the Lagrange multiplier moved
+
+
+def test_bootstrap_stops_only_at_terminal_last_steps():
+    # three trajectories: done inside and at the end (robomimic success), a timeout, a D4RL terminal
+    data = SimpleNamespace(terminals=np.array([0, 1, 1, 1, 0, 0, 0, 0, 1], dtype=bool),
+                           traj_starts=np.array([0, 4, 7]), traj_lengths=np.array([4, 3, 2]))
+    np.testing.assert_array_equal(cql.bootstrap_stops(data), [0, 0, 0, 1, 0, 0, 0, 0, 1])
+
+
+def test_robomimic_success_states_inside_a_trajectory_keep_bootstrapping(robomimic_file):
+    data = common.load_dataset(str(robomimic_file))
+    last = data.traj_starts + data.traj_lengths - 1
+    stops = cql.bootstrap_stops(data)
+    assert data.terminals.sum() > data.terminals[last].sum() > 0  # the file marks states inside trajectories done
+    np.testing.assert_array_equal(np.flatnonzero(stops), last[data.terminals[last]])
 
 
 def test_actor_log_prob_is_the_squashed_gaussian_density():

@@ -82,6 +82,20 @@ def test_future_tokens_do_not_change_earlier_predictions(t0):
     assert not torch.allclose(after[:, t0], before[:, t0])  # the test can see a change where there is one
 
 
+@pytest.mark.parametrize("T", [1, 2, 6])
+@pytest.mark.parametrize("num_heads", [1, 2])
+def test_act_is_the_last_prediction_of_forward(T, num_heads):
+    model = make_model(num_heads=num_heads).eval()
+    inputs = random_inputs(B=4, T=T)
+    with torch.no_grad():
+        full, last = model(*inputs)[:, -1], model.act(*inputs)
+        inputs[2][:, -1] = 0.5  # the last action is what act predicts: its value is never read
+        unread = model.act(*inputs)
+    assert last.shape == (4, 3)
+    torch.testing.assert_close(last, full, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(unread, last, rtol=0, atol=0)
+
+
 def test_padded_positions_do_not_change_the_loss():
     model = make_model().eval()
     rtg, states, actions, timesteps = random_inputs(B=4, T=8)
@@ -212,9 +226,9 @@ class RecordInputs(torch.nn.Module):
         super().__init__()
         self.seen = []
 
-    def forward(self, rtg, states, actions, timesteps):
+    def act(self, rtg, states, actions, timesteps):
         self.seen.append((rtg[..., 0].clone(), states[..., 0].clone(), timesteps.clone()))
-        return torch.zeros(*timesteps.shape, 1)
+        return torch.zeros(len(timesteps), 1)
 
 
 @pytest.mark.parametrize("benchmark", ["d4rl", "robomimic"])
