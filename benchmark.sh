@@ -2,7 +2,7 @@
 # Run algorithms x datasets x seeds, then write the paper's tables and learning curves (report.py).
 #
 #   bash benchmark.sh                                  # the paper sweep: 5 algos x 11 datasets x 5 seeds
-#   bash benchmark.sh --quick                          # CPU profile, under 30 min on 2 cores (see below)
+#   bash benchmark.sh --quick                          # CPU profile, about 4 min on 2 cores (see below)
 #   ALGOS="bc fbc" SEEDS="0 1" bash benchmark.sh -- --device cuda --track
 #   DATASETS="/data/hopper_medium_replay.hdf5 lift-mg" bash benchmark.sh --dry-run
 #
@@ -38,8 +38,8 @@ REGISTERED=" $(echo $PAPER_DATASETS) "
 
 # Quick profile (CPU): BC vs FBC on two sparsified Hopper sets, 3 seeds, 10k gradient steps each
 # (1/10 of the paper's), evaluated every 2k steps on 10 episodes (20 at the end): 12 runs, 2 at once.
-# Measured on 2 shared cores: 12 min; final score medium-replay BC 17.6 ± 3.0 vs FBC 42.5 ± 11.7,
-# medium-expert BC 81.4 ± 6.0 vs FBC 92.0 ± 0.3 (on Hopper data in the D4RL layout, not D4RL's own files).
+# Measured on 2 shared cores: 4 min; final score medium-replay BC 18.0 ± 3.6 vs FBC 32.2 ± 3.0,
+# medium-expert BC 81.2 ± 6.2 vs FBC 92.0 ± 0.2 (on Hopper data in the D4RL layout, not D4RL's own files).
 # Left out by default: robomimic (Lift's FBC reaches only 0.2 success after 15k steps, and each of its
 # 400-step episodes costs ~3 s of robosuite) and DT/FDT/CQL (a DT step, batch 512 x 60 tokens, takes
 # seconds on a CPU). Name them in ALGOS/DATASETS to add them; they get the flags below.
