@@ -6,8 +6,9 @@
   (6 demos x 15 steps; demos 1, 3, 4, 5 successful, some with reward back to 0). Session-scoped.
 - `http_server`: a real HTTP server on 127.0.0.1 serving `http_server.root` (a fresh folder
   per test), honouring `Range: bytes=N-`; `http_server.mode` switches it to "normal",
-  "drop" (announce the full Content-Length, send `drop_after` bytes, close), "404", "500" or
-  "ignore_range" (always 200 with the whole file). Every request is logged in
+  "drop" (announce the full Content-Length, send `drop_after` bytes, close), "stall" (the same,
+  but wait 2 s before closing, so a client's read times out), "404", "500" or "ignore_range"
+  (always 200 with the whole file). Every request is logged in
   `http_server.requests`. The server thread lives for the session; its state is reset per test.
 
 The file builders (`write_d4rl`, `write_robomimic`, ...) live in tests/fixtures.py.
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import re
 import threading
+import time
 import urllib.parse
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -40,7 +42,7 @@ def robomimic_file(tmp_path_factory) -> Path:
 # Local HTTP server
 # ---------------------------------------------------------------------------------------------
 
-MODES = ("normal", "drop", "404", "500", "ignore_range")
+MODES = ("normal", "drop", "stall", "404", "500", "ignore_range")
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -85,12 +87,14 @@ class _Handler(BaseHTTPRequestHandler):
         if status == 206:
             self.send_header("Content-Range", f"bytes {start}-{size - 1}/{size}")
         self.end_headers()
-        if mode == "drop":
+        if mode in ("drop", "stall"):
             body = body[: state.drop_after]
             self.close_connection = True
         try:
             self.wfile.write(body)
             self.wfile.flush()
+            if mode == "stall":
+                time.sleep(2.0)
         except (BrokenPipeError, ConnectionResetError):
             pass
 

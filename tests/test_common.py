@@ -169,6 +169,25 @@ def test_download_resumes_after_dropped_connections(http_server, tmp_path, chunk
     assert [r["range"] for r in http_server.requests] == [None, "bytes=100000-", "bytes=150000-"]
 
 
+def test_download_read_timeout_keeps_partial_for_resume(http_server, tmp_path):
+    data = payload()
+    http_server.put("a.hdf5", data)
+    url, target, part = http_server.url("a.hdf5"), tmp_path / "a.hdf5", tmp_path / "a.hdf5.part"
+    http_server.set_mode("stall", drop_after=100_000)  # the server goes silent mid-body
+    with pytest.raises(DatasetError) as excinfo:
+        common.download(url, target, chunk_bytes=4096, timeout_s=0.3)
+    message = one_line(excinfo)
+    kept = part.read_bytes()
+    assert "TimeoutError" in message and f"at {len(kept)} bytes" in message and str(part) in message
+    assert 90_000 < len(kept) <= 100_000 and kept == data[: len(kept)]  # whole chunks only
+    assert not target.exists()
+
+    http_server.set_mode("normal")
+    common.download(url, target, chunk_bytes=4096)
+    assert target.read_bytes() == data and not part.exists()
+    assert http_server.requests[-1]["range"] == f"bytes={len(kept)}-"
+
+
 def test_download_restarts_when_server_ignores_range(http_server, tmp_path):
     data = payload()
     http_server.put("a.hdf5", data)
