@@ -173,7 +173,7 @@ def main(args: Args):
     actor = Actor(
         data.obs_dim, data.act_dim, args.hidden_dim, args.num_layers, obs_mean, obs_std, act_space.low, act_space.high
     ).to(device)
-    # fused: the whole update in one kernel, about 1.7x faster per step than the default on a CPU
+    # fused: the whole update in one kernel; the whole step is 1.6-1.7x faster than with the default on a CPU
     optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(args.lr_decay_epochs), args.lr_decay_factor)
     generator = torch.Generator(device=device).manual_seed(args.seed)
