@@ -51,8 +51,8 @@ class Args:
     """Adam learning rate of the Q networks and of the Lagrange multiplier (default: 3e-4 D4RL, 1e-3 robomimic)"""
     actor_hidden_dims: Optional[tuple[int, ...]] = None
     """actor hidden layer sizes (default: 256 256 256 on D4RL as CORL, 300 400 on robomimic)"""
-    critic_hidden_dims: tuple[int, ...] = (256, 256, 256)
-    """hidden layer sizes of each Q network (CORL's)"""
+    critic_hidden_dims: Optional[tuple[int, ...]] = None
+    """hidden layer sizes of each Q network (default: 256 256 256 on D4RL as CORL, 300 400 on robomimic)"""
     soft_target_update_rate: float = 5e-3
     """tau of the target networks' Polyak update"""
     target_update_period: int = 1
@@ -98,11 +98,13 @@ class Args:
 
 
 def resolve_benchmark_defaults(args: Args, benchmark: str) -> Args:
-    """Args with every `None` default filled in for "d4rl" or "robomimic" (the paper's table)."""
+    """Args with every `None` default filled in for "d4rl" or "robomimic": the paper's table, read as
+    CORL's CQL defaults on D4RL and robomimic's CQL defaults on robomimic."""
     d4rl = benchmark == "d4rl"
     defaults = dict(
         qf_lr=3e-4 if d4rl else 1e-3,
         actor_hidden_dims=(256, 256, 256) if d4rl else (300, 400),
+        critic_hidden_dims=(256, 256, 256) if d4rl else (300, 400),  # robomimic's CQL, like its actor and Q lr
         cql_lagrange=not d4rl,
         cql_target_action_gap=-1.0 if d4rl else 5.0,
         normalize_states=d4rl,
@@ -347,6 +349,9 @@ def bootstrap_stops(data):
 
 
 def main(args: Args):
+    # flush subnormal floats to 0: x86 CPUs compute on them many times slower, and weights fed by
+    # robomimic states near 0 (1e-33) decay into that range under weight decay
+    torch.set_flush_denormal(True)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     device = torch.device(args.device)

@@ -68,7 +68,8 @@ class Args:
     dropout: float = 0.1
     """dropout on the embeddings, the attention weights and each residual branch"""
     max_ep_len: int = 1000
-    """rows of the learned timestep embedding (later timesteps share the last row)"""
+    """rows of the learned timestep embedding; a timestep past the training data's longest trajectory
+    (or past this) reads the row of that trajectory's last timestep"""
     rtg_scale: Optional[float] = None
     """returns-to-go are divided by this (default: 1000 on D4RL, 1 on robomimic)"""
     target_return: Optional[tuple[float, ...]] = None
@@ -185,13 +186,15 @@ class DecisionTransformer(nn.Module):
 
     Each token is its own linear embedding plus a learned timestep embedding (no positional
     embedding, as in the reference code), so a window's tokens mean the same wherever they sit.
+    `last_timestep` is the last timestep of the longest training trajectory: later ones are read
+    as it, since their rows of the embedding never get a gradient and keep their random init.
     """
 
-    def __init__(self, obs_dim, act_dim, embed_dim, num_layers, num_heads, dropout, max_ep_len,
+    def __init__(self, obs_dim, act_dim, embed_dim, num_layers, num_heads, dropout, max_ep_len, last_timestep,
                  obs_mean, obs_std, act_low, act_high):
         super().__init__()
-        self.max_ep_len = max_ep_len
         self.embed_timestep = nn.Embedding(max_ep_len, embed_dim)
+        self.register_buffer("last_timestep", torch.tensor(min(last_timestep, max_ep_len - 1)))
         self.embed_return = nn.Linear(1, embed_dim)
         self.embed_state = nn.Linear(obs_dim, embed_dim)
         self.embed_action = nn.Linear(act_dim, embed_dim)
@@ -200,12 +203,11 @@ class DecisionTransformer(nn.Module):
         self.blocks = nn.ModuleList([Block(embed_dim, num_heads, dropout) for _ in range(num_layers)])
         self.ln_f = nn.LayerNorm(embed_dim)
         self.predict_action = nn.Linear(embed_dim, act_dim)
-        for name, p in self.blocks.named_parameters():  # GPT-2's init of the transformer (HF GPT2Model)
+        for name, p in self.blocks.named_parameters():  # the reference's GPT-2 init (kzl's trajectory_gpt2)
             if name.endswith("bias"):
                 nn.init.zeros_(p)
-            elif p.dim() == 2:
-                std = 0.02 / np.sqrt(2 * num_layers) if name.endswith(("proj.weight", "mlp.2.weight")) else 0.02
-                nn.init.normal_(p, std=std)
+            elif p.dim() == 2:  # N(0, 0.02) for every weight, residual projections included
+                nn.init.normal_(p, std=0.02)
         self.register_buffer("obs_mean", torch.as_tensor(obs_mean, dtype=torch.float32))
         self.register_buffer("obs_std", torch.as_tensor(obs_std, dtype=torch.float32))
         self.register_buffer("act_scale", torch.as_tensor((act_high - act_low) / 2, dtype=torch.float32))
@@ -214,7 +216,7 @@ class DecisionTransformer(nn.Module):
     def embed(self, returns_to_go, states, actions, timesteps):
         # (B, T, 1), (B, T, obs_dim), (B, T, act_dim), (B, T) -> (B, 3T, C): R̂_1, s_1, a_1, R̂_2, ...
         B, T = timesteps.shape
-        time_emb = self.embed_timestep(timesteps.clamp(max=self.max_ep_len - 1))  # (B, T, C)
+        time_emb = self.embed_timestep(timesteps.clamp(max=self.last_timestep))  # (B, T, C)
         states = (states - self.obs_mean) / self.obs_std
         tokens = torch.stack([self.embed_return(returns_to_go), self.embed_state(states), self.embed_action(actions)], dim=2)
         return self.drop(self.embed_ln((tokens + time_emb[:, :, None]).reshape(B, 3 * T, -1)))
@@ -294,6 +296,9 @@ def save_atomic(path: Path, write) -> None:
 
 
 def main(args: Args):
+    # flush subnormal floats to 0: x86 CPUs compute on them many times slower, and weights fed by
+    # robomimic states near 0 (1e-33) decay into that range under weight decay
+    torch.set_flush_denormal(True)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     device = torch.device(args.device)
@@ -325,7 +330,7 @@ def main(args: Args):
     act_space = envs.envs[0].action_space
     model = DecisionTransformer(
         data.obs_dim, data.act_dim, args.embed_dim, args.num_layers, args.num_heads, args.dropout, args.max_ep_len,
-        obs_mean, obs_std, act_space.low, act_space.high,
+        int(data.traj_lengths.max()) - 1, obs_mean, obs_std, act_space.low, act_space.high,
     ).to(device)
     # fused: the whole update in one kernel (the default runs several per parameter tensor)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay, fused=True)
@@ -351,7 +356,8 @@ def main(args: Args):
     run_dir.mkdir(parents=True, exist_ok=True)
     config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
               "num_transitions": len(data.observations), "normalize_states": normalize, "context_len": K,
-              "rtg_scale": rtg_scale, "target_return": targets}
+              "rtg_scale": rtg_scale, "target_return": targets,
+              "last_timestep": int(model.last_timestep)}
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:
         import wandb

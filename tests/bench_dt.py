@@ -54,9 +54,10 @@ class MHABlock(nn.Module):
 
 def build(data, kind, device, config=None):
     """The paper's DT (or the model of a run's config.json), untrained."""
-    c = {"embed_dim": 128, "num_layers": 3, "num_heads": 1, "dropout": 0.1, "max_ep_len": 1000, **(config or {})}
+    c = {"embed_dim": 128, "num_layers": 3, "num_heads": 1, "dropout": 0.1, "max_ep_len": 1000, "last_timestep": 999,
+         **(config or {})}
     model = dt.DecisionTransformer(
-        data.obs_dim, data.act_dim, c["embed_dim"], c["num_layers"], c["num_heads"], c["dropout"], c["max_ep_len"],
+        data.obs_dim, data.act_dim, c["embed_dim"], c["num_layers"], c["num_heads"], c["dropout"], c["max_ep_len"], c["last_timestep"],
         data.observations.mean(0), data.observations.std(0) + 1e-3,
         -np.ones(data.act_dim, dtype=np.float32), np.ones(data.act_dim, dtype=np.float32),
     )

@@ -63,7 +63,7 @@ def test_d4rl_end_to_end_in_hopper(d4rl_file, tmp_path):
 
 def test_robomimic_end_to_end_in_lift(robomimic_file, tmp_path):
     args = tiny(robomimic_file, tmp_path / "run", epochs=1, eval_episodes=1, final_eval_episodes=1, eval_envs=1,
-                actor_hidden_dims=None, critic_hidden_dims=(32, 32))
+                actor_hidden_dims=None, critic_hidden_dims=None)
     summary = cql.main(args)
     rows = read_evals(tmp_path / "run")
     assert len(rows) == 1 and float(rows[0]["score"]) in (0.0, 1.0)  # success rate of one episode
@@ -71,9 +71,17 @@ def test_robomimic_end_to_end_in_lift(robomimic_file, tmp_path):
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     # the Robomimic column of the paper's table, states left raw
     assert (config["qf_lr"], config["actor_hidden_dims"], config["normalize_states"]) == (1e-3, [300, 400], False)
+    assert config["critic_hidden_dims"] == [300, 400]  # robomimic's CQL critic, as its actor
     assert (config["cql_lagrange"], config["cql_target_action_gap"]) == (True, 5.0)
     ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
     assert ckpt["agent"]["log_alpha_prime"] != 1.0  # the Lagrange multiplier moved
+
+
+def test_network_defaults_follow_one_reference_per_benchmark():
+    d4rl, robomimic = (cql.resolve_benchmark_defaults(cql.Args(), b) for b in ("d4rl", "robomimic"))
+    assert (d4rl.actor_hidden_dims, d4rl.critic_hidden_dims, d4rl.qf_lr) == ((256, 256, 256), (256, 256, 256), 3e-4)  # CORL
+    assert (robomimic.actor_hidden_dims, robomimic.critic_hidden_dims, robomimic.qf_lr) == ((300, 400), (300, 400), 1e-3)
+    assert cql.resolve_benchmark_defaults(cql.Args(critic_hidden_dims=(64,)), "robomimic").critic_hidden_dims == (64,)
 
 
 def test_bootstrap_stops_only_at_terminal_last_steps():

@@ -31,10 +31,10 @@ def one_thread():
 
 def make_model(obs_dim=11, act_dim=3, seed=0, **kwargs):
     torch.manual_seed(seed)
-    config = dict(embed_dim=32, num_layers=2, num_heads=2, dropout=0.1, max_ep_len=1000) | kwargs
+    config = dict(embed_dim=32, num_layers=2, num_heads=2, dropout=0.1, max_ep_len=1000, last_timestep=999) | kwargs
     return dt.DecisionTransformer(
         obs_dim, act_dim, config["embed_dim"], config["num_layers"], config["num_heads"], config["dropout"],
-        config["max_ep_len"], np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim),
+        config["max_ep_len"], config["last_timestep"], np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim),
     )
 
 
@@ -120,6 +120,17 @@ def test_actions_are_squashed_into_the_action_box():
         pred = model(rtg * 100, states * 100, actions, timesteps)
     assert (pred[..., 0] >= -1).all() and (pred[..., 0] <= 3).all()
     assert (pred[..., 1].abs() <= 0.5).all()
+
+
+def test_transformer_weights_are_initialised_as_the_reference():
+    """kzl's trajectory_gpt2 (the paper's DT reference): N(0, 0.02) for every weight of the blocks,
+    the residual projections included, and zero biases."""
+    model = make_model(embed_dim=128, num_layers=3, num_heads=1)
+    for name, p in model.blocks.named_parameters():
+        if name.endswith("bias"):
+            assert not p.any(), name
+        elif p.dim() == 2:
+            assert p.std().item() == pytest.approx(0.02, rel=0.05), name
 
 
 def test_parameter_count_of_the_papers_config():
@@ -285,6 +296,28 @@ def test_tiny_run_robomimic(module, robomimic_file, tmp_path):
     assert summary["context_len"] == 1 and summary["target_return"] == [1.0]
     assert summary["num_trajectories"] == (6 if module is dt else 4)  # fdt: the successful demos
     assert 0 <= summary["final_score"] <= 1
+
+
+@pytest.mark.parametrize("module", [dt, fdt], ids=["dt", "fdt"])
+def test_timesteps_past_the_longest_trajectory_act_as_its_last(module, robomimic_file, tmp_path):
+    """The demos have 15 steps and evaluation runs to 400: from timestep 14 on the action is the one
+    of timestep 14, never one read from an embedding row that training did not reach."""
+    module.main(tiny_args(module, robomimic_file, tmp_path / "run", eval_episodes=1, final_eval_episodes=1, eval_envs=1))
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["last_timestep"] == 14
+    model = module.DecisionTransformer(
+        19, 7, config["embed_dim"], config["num_layers"], config["num_heads"], 0.0, config["max_ep_len"], 0,
+        np.zeros(19), np.ones(19), -np.ones(7), np.ones(7))
+    model.load_state_dict(weights(tmp_path / "run"))
+    model.eval()
+    assert model.last_timestep.item() == 14  # restored from the checkpoint
+    g = torch.Generator().manual_seed(0)
+    rtg, states, actions = torch.ones(1, 1, 1), torch.randn(1, 1, 19, generator=g), torch.zeros(1, 1, 7)
+    with torch.no_grad():
+        act = {t: model.act(rtg, states, actions, torch.full((1, 1), t)) for t in (3, 14, 15, 150, 399, 5000)}
+    for t in (15, 150, 399, 5000):
+        torch.testing.assert_close(act[t], act[14], rtol=0, atol=0)
+    assert not torch.equal(act[3], act[14])  # the timestep is an input: the test can see a change
 
 
 def test_bf16_and_several_targets(d4rl_file, tmp_path):
