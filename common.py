@@ -12,6 +12,7 @@ with a one-line message; the scripts print it and exit with status 1.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import http.client
 import json
 import os
@@ -55,7 +56,8 @@ D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "nex
 
 
 class DatasetError(Exception):
-    """A problem the user can fix (bad name, bad file, no network); its message is one line."""
+    """A problem the user can act on (bad name, bad file, no network, a dead evaluation worker); its
+    message is one line."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -220,13 +222,17 @@ class OfflineDataset:
 
     def make_env(self, check: bool = True) -> gym.Env:
         """One evaluation env; with `check`, fail clearly if its observations do not match the data."""
-        if self.benchmark == "d4rl":
-            return make_d4rl_env(self.env_id, self.obs_dim if check else None)
-        return make_robomimic_env(self.env_args, self.observations if check else None)
+        return make_eval_env(self.benchmark, self.env_id, self.env_args, self.observations if check else None)
 
-    def make_envs(self, num_envs: int) -> "BatchedEnvs":
-        """`num_envs` evaluation envs that step together (the first one checked against the data)."""
-        return BatchedEnvs([self.make_env(check=i == 0) for i in range(num_envs)])
+    def make_envs(self, num_envs: int, workers: int | None = None) -> "BatchedEnvs":
+        """`num_envs` evaluation envs that step together (the first one checked against the data), in
+        `workers` processes (0: in this one; None: `default_eval_workers` of the benchmark)."""
+        workers = min(num_envs, default_eval_workers(self.benchmark) if workers is None else workers)
+        rows = self.observations[:: max(1, len(self.observations) // 500)]  # what the check reads, not the whole data
+        make_env = functools.partial(_make_batch_env, self.benchmark, self.env_id, self.env_args, rows)
+        if workers <= 0:
+            return BatchedEnvs([make_env(i) for i in range(num_envs)])
+        return BatchedEnvs.in_workers(make_env, num_envs, workers, self.env_id)
 
     def score(self, episode_returns: np.ndarray, episode_successes: np.ndarray) -> np.ndarray:
         """Per-episode score: D4RL normalized return x100 (0 = random, 100 = expert); robomimic 0/1."""
@@ -408,6 +414,18 @@ def load_dataset(name_or_path: str, env: str | None = None) -> OfflineDataset:
 # ---------------------------------------------------------------------------------------------
 
 
+def make_eval_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray | None = None) -> gym.Env:
+    """One evaluation env of a dataset; given (some of) the data's observations, it is checked against them."""
+    if benchmark == "d4rl":
+        return make_d4rl_env(env_id, None if observations is None else observations.shape[1])
+    return make_robomimic_env(env_args, observations)
+
+
+def _make_batch_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray, index: int) -> gym.Env:
+    """Env `index` of an evaluation batch: the first is checked against `observations`."""
+    return make_eval_env(benchmark, env_id, env_args, observations if index == 0 else None)
+
+
 def make_d4rl_env(env_id: str, obs_dim: int | None = None) -> gym.Env:
     """gymnasium MuJoCo env (dense reward) with D4RL's 1000-step limit."""
     with warnings.catch_warnings():  # v4 is chosen on purpose (see D4RL_ENV_VERSION)
@@ -524,40 +542,155 @@ def make_robomimic_env(env_args: dict, observations: np.ndarray | None = None) -
     return env
 
 
+def default_eval_workers(benchmark: str) -> int:
+    """Evaluation worker processes by default: on robomimic one per CPU this process may use
+    (`os.sched_getaffinity`, so a SLURM task's --cpus-per-task is respected), since a robosuite step
+    costs milliseconds; on D4RL none, since a gymnasium MuJoCo step costs less than sending it to a
+    process and back (README, Speed)."""
+    return len(os.sched_getaffinity(0)) if benchmark == "robomimic" else 0
+
+
+def _reset_envs(envs: list, seeds: list) -> list:
+    return [env.reset(seed=int(seed))[0] for env, seed in zip(envs, seeds)]
+
+
+def _step_envs(envs: list, which: list, actions: np.ndarray) -> list:
+    """Step envs[i] for each i in `which`: (obs, reward, done, success) of each."""
+    out = []
+    for i, action in zip(which, actions):
+        obs, reward, terminated, truncated, info = envs[i].step(action)
+        out.append((obs, reward, terminated or truncated, bool(info.get("success", False))))
+    return out
+
+
+def _close_envs(envs: list) -> None:
+    for env in envs:
+        env.close()
+
+
+_ENV_CALLS = {"reset": _reset_envs, "step": _step_envs, "close": _close_envs}
+
+
+def _env_worker(conn, make_env: Callable[[int], gym.Env], indices: list) -> None:
+    """Body of a worker process: make envs `indices`, then answer (call, args) until "close"."""
+    try:
+        envs = [make_env(i) for i in indices]
+        conn.send(("ok", envs[0].action_space))
+        while True:
+            call, args = conn.recv()
+            conn.send(("ok", _ENV_CALLS[call](envs, *args)))
+            if call == "close":
+                return
+    except BaseException as err:  # the parent raises it, naming the env
+        conn.send(("error", err if isinstance(err, DatasetError) else f"{type(err).__name__}: {err}"))
+
+
 class BatchedEnvs:
     """N evaluation envs stepped together; after `reset(seeds)`, env i plays one episode seeded seeds[i].
 
     An env whose episode has ended is not stepped again: its observation is repeated and its
     reward is 0, so the caller can act for all envs in one forward pass until `done.all()`.
+    `BatchedEnvs(envs)` steps them in this process; `BatchedEnvs.in_workers` makes and steps them
+    in worker processes, env i in worker i % workers, each worker stepping its envs one after the
+    other while the others do the same. Seeds and actions decide an episode either way.
     """
 
     def __init__(self, envs: list[gym.Env]):
-        self.envs = envs
-        self.num_envs = len(envs)
+        self.envs, self.num_envs, self.workers = envs, len(envs), []
+        self.action_space = envs[0].action_space
+
+    @classmethod
+    def in_workers(cls, make_env: Callable[[int], gym.Env], num_envs: int, workers: int, name: str) -> "BatchedEnvs":
+        """`num_envs` envs made by `make_env(i)` (picklable) inside `workers` processes, in parallel."""
+        import multiprocessing
+
+        # forkserver: workers fork from a small server process that imported the calling script once;
+        # fork of this process would copy its address space (a robosuite env reserves ~1.6 GB of it),
+        # threads and GPU context, and spawn would import the script, torch and all, into each worker
+        context = multiprocessing.get_context("forkserver")
+        self = cls.__new__(cls)
+        self.envs, self.num_envs, self.name, self.workers = [], num_envs, name, []
+        for w in range(workers):
+            parent_end, child_end = context.Pipe()
+            process = context.Process(target=_env_worker, args=(child_end, make_env, list(range(w, num_envs, workers))),
+                                      daemon=True, name=f"eval-{name}-{w}")
+            process.start()
+            child_end.close()  # so that the worker's death reads as end of file here
+            self.workers.append((parent_end, process))
+        self.action_space = self._gather()[0]
+        return self
+
+    def _gather(self) -> list:
+        """The answer of every worker, in order; a failed or dead worker raises DatasetError naming the env."""
+        answers = []
+        for w, (conn, process) in enumerate(self.workers):
+            while not conn.poll(1.0) and process.is_alive():
+                pass
+            try:
+                status, value = conn.recv()
+            except (EOFError, ConnectionError):
+                process.join(1.0)
+                status, value = "error", f"died (exit code {process.exitcode})"
+            if status == "error":
+                envs = list(range(w, self.num_envs, len(self.workers)))
+                self.close(wait=False)
+                if isinstance(value, DatasetError):
+                    raise value
+                raise DatasetError(f"evaluation worker {w} of {self.name} (envs {envs}) {value}; "
+                                   "--eval-workers 0 steps the envs in this process")
+            answers.append(value)
+        return answers
+
+    def _call(self, call: str, args_per_group: list) -> list:
+        """Run `_ENV_CALLS[call]` on each group of envs (all envs in this process, or each worker's)."""
+        if not self.workers:
+            return [_ENV_CALLS[call](self.envs, *args_per_group[0])]
+        for (conn, _), args in zip(self.workers, args_per_group):
+            conn.send((call, args))
+        return self._gather()
 
     def reset(self, seeds: list[int]) -> np.ndarray:
         """Start len(seeds) <= num_envs episodes; returns their first observations (n, obs_dim) float32."""
-        self.active = self.envs[: len(seeds)]
-        self.obs = np.stack([env.reset(seed=s)[0] for env, s in zip(self.active, seeds)]).astype(np.float32)
-        self.done = np.zeros(len(seeds), dtype=bool)
-        self.returns = np.zeros(len(seeds))  # the env's own reward: dense on D4RL, success on robomimic
-        self.successes = np.zeros(len(seeds), dtype=bool)
+        groups = max(1, len(self.workers))
+        n = len(seeds)
+        first_obs = self._call("reset", [(seeds[g::groups],) for g in range(groups)])
+        self.obs = np.zeros((n, len(first_obs[0][0])), dtype=np.float32)
+        for g, obs in enumerate(first_obs):
+            self.obs[g::groups] = obs
+        self.done = np.zeros(n, dtype=bool)
+        self.returns = np.zeros(n)  # the env's own reward: dense on D4RL, success on robomimic
+        self.successes = np.zeros(n, dtype=bool)
         return self.obs
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Step every unfinished env; returns (obs (n, obs_dim), reward (n,), done (n,))."""
-        rewards = np.zeros(len(self.active))
-        for i in np.flatnonzero(~self.done):
-            obs, reward, terminated, truncated, info = self.active[i].step(actions[i])
-            self.obs[i], rewards[i] = obs, reward
-            self.done[i] = terminated or truncated
-            self.successes[i] |= bool(info.get("success", False))
+        groups = max(1, len(self.workers))
+        live = np.flatnonzero(~self.done)
+        live_per_group = [live[live % groups == g] for g in range(groups)]
+        results = self._call("step", [(list(rows // groups), actions[rows]) for rows in live_per_group])
+        rewards = np.zeros(len(self.done))
+        for rows, result in zip(live_per_group, results):
+            for i, (obs, reward, done, success) in zip(rows, result):
+                self.obs[i], rewards[i], self.done[i] = obs, reward, done
+                self.successes[i] |= success
         self.returns += rewards
         return self.obs, rewards, self.done.copy()
 
-    def close(self) -> None:
-        for env in self.envs:
-            env.close()
+    def close(self, wait: bool = True) -> None:
+        if not self.workers:
+            return _close_envs(self.envs)
+        for conn, process in self.workers:
+            if wait and process.is_alive():
+                try:
+                    conn.send(("close", ()))
+                    conn.recv()
+                except (EOFError, ConnectionError, BrokenPipeError):
+                    pass
+            process.join(5.0 if wait else 0.0)
+            if process.is_alive():
+                process.kill()
+                process.join()
+        self.workers = []
 
 
 # ---------------------------------------------------------------------------------------------

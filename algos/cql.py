@@ -87,6 +87,8 @@ class Args:
     """episodes of the evaluation after the last epoch"""
     eval_envs: int = 50
     """envs stepping together during evaluation; more episodes run in further rounds"""
+    eval_workers: Optional[int] = None
+    """processes stepping the evaluation envs, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
     run_dir: Optional[str] = None
     """output folder (default: runs/<algo>__<dataset>__s<seed>)"""
     resume: bool = False
@@ -380,8 +382,8 @@ def main(args: Args):
     rewards = to_device(args.reward_scale * data.rewards + args.reward_bias)  # sparse: nonzero on last steps only
     dones = to_device(bootstrap_stops(data))
 
-    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)))
-    act_space = envs.envs[0].action_space
+    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers)
+    act_space = envs.action_space
     agent = CQL(args, data.obs_dim, data.act_dim, obs_mean, obs_std, act_space.low, act_space.high, device)
     generator = torch.Generator(device=device).manual_seed(args.seed)
     actor_params = sum(p.numel() for p in agent.actor.parameters())

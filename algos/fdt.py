@@ -86,6 +86,8 @@ class Args:
     """episodes of the evaluation after the last epoch"""
     eval_envs: int = 50
     """envs stepping together during evaluation; more episodes run in further rounds"""
+    eval_workers: Optional[int] = None
+    """processes stepping the evaluation envs, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
     run_dir: Optional[str] = None
     """output folder (default: runs/<algo>__<dataset>__s<seed>)"""
     resume: bool = False
@@ -326,8 +328,8 @@ def main(args: Args):
     print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")
     rtg, observations, actions, timesteps, traj_end = trajectory_tensors(data, rtg_scale, device)
 
-    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)))
-    act_space = envs.envs[0].action_space
+    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers)
+    act_space = envs.action_space
     model = DecisionTransformer(
         data.obs_dim, data.act_dim, args.embed_dim, args.num_layers, args.num_heads, args.dropout, args.max_ep_len,
         int(data.traj_lengths.max()) - 1, obs_mean, obs_std, act_space.low, act_space.high,

@@ -6,6 +6,9 @@
    beforehand, forward/backward/step only); target ratio >= 0.9.
 2. wall-clock of bc.py's 50-episode batched evaluation vs pure simulation of the same number of
    env steps with random actions; target ratio <= 1.3 on Hopper.
+3. bc.py's grad steps/s over 6000 steps on the Hopper, Lift and Can files (the shared ones beside
+   the Hopper file given), each as a ratio to Hopper's (target >= 0.8), and over its first 1000 steps,
+   so a slowdown that builds up during training shows.
 """
 
 import sys
@@ -18,8 +21,10 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bc  # noqa: E402
 import common  # noqa: E402
+from fixtures import training_drift  # noqa: E402
 
 DEFAULT = str(Path(__file__).resolve().parents[2] / "shared" / "datasets" / "hopper_medium_replay.hdf5")
 
@@ -56,7 +61,7 @@ def main(path, rounds=20, steps=300):
     print(f"\ntraining: bc.py {np.median(script):.0f} grad steps/s, bare loop {np.median(bare):.0f} grad steps/s; "
           f"ratio per round: median {np.median(ratios):.3f}, range {min(ratios):.3f}-{max(ratios):.3f} (target >= 0.9)")
 
-    envs = data.make_envs(50)
+    envs = data.make_envs(50, workers=0)  # the in-process stepping this compares with
     actor.eval()
     start = time.perf_counter()
     returns, _ = bc.evaluate(actor, envs, data, 50, seed=0, device="cpu")
@@ -90,6 +95,10 @@ def main(path, rounds=20, steps=300):
     sim_s = time.perf_counter() - start
     print(f"evaluation: 50 episodes, {steps} env steps, {eval_s:.2f} s; random-action simulation of "
           f"{steps} steps {sim_s:.2f} s; ratio {eval_s / sim_s:.3f} (target <= 1.3); mean return {returns.mean():.1f}")
+    envs.close()
+
+    folder = Path(path).parent
+    training_drift(bc, [path] + [str(folder / f) for f in ("lift_mg_like.hdf5", "can_mg_like.hdf5") if (folder / f).exists()])
 
 
 if __name__ == "__main__":

@@ -6,7 +6,10 @@ Times `cql.CQL.update` (the step `cql.py`'s loop runs, batch indexing included) 
 defaults for each benchmark: Hopper shapes (11-dim state, 3-dim action, D4RL settings) and Lift
 shapes (19-dim state, 7-dim action, robomimic settings: actor 300-400, Lagrange on), on the CPU at
 each thread count and on the GPU when there is one. The data are random tensors of a dataset's
-size: the step's cost does not depend on their values.
+size. Then cql.py's own training on real files (the `--dataset` Hopper file and the shared Lift
+and Can files beside it), over `--drift-steps` steps at batch `--drift-batch-size` with the same
+net everywhere (robomimic's settings), each file's rate as a ratio to Hopper's (target >= 0.8):
+values do matter there, since denormal floats slowed training on robomimic states.
 """
 
 import argparse
@@ -18,7 +21,11 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cql  # noqa: E402
+from fixtures import training_drift  # noqa: E402
+
+HOPPER = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "hopper_medium_replay.hdf5"
 
 SHAPES = {"d4rl (Hopper)": (11, 3), "robomimic (Lift)": (19, 7)}
 
@@ -53,6 +60,10 @@ def main():
     parser.add_argument("--steps", type=int, default=5, help="timed gradient steps on the CPU (x40 on the GPU)")
     parser.add_argument("--batch-size", type=int, default=2048, help="transitions per step (the paper's: 2048)")
     parser.add_argument("--threads", type=int, nargs="+", default=sorted({1, torch.get_num_threads()}))
+    parser.add_argument("--dataset", default=str(HOPPER), help="D4RL-layout file of the drift check")
+    parser.add_argument("--drift-steps", type=int, default=6000)
+    parser.add_argument("--drift-batch-size", type=int, default=64)
+    parser.add_argument("--skip-drift", action="store_true")
     opts = parser.parse_args()
     full_run = 100 * 1250  # the paper's 100 iterations x 1250 steps
     print(f"batch {opts.batch_size}; torch {torch.__version__}; paper run = {full_run} grad steps")
@@ -65,6 +76,12 @@ def main():
             steps = opts.steps * (40 if device == "cuda" else 1)
             rate = steps_per_s(benchmark.split()[0], obs_dim, act_dim, opts.batch_size, steps, device)
             print(f"{name:>28} | {benchmark:<17} | {rate:8.3f} grad steps/s | paper run {full_run / rate / 3600:8.1f} h")
+    if not opts.skip_drift:
+        folder = Path(opts.dataset).parent
+        paths = [opts.dataset] + [str(folder / f) for f in ("lift_mg_like.hdf5", "can_mg_like.hdf5") if (folder / f).exists()]
+        robomimic_net = dict(actor_hidden_dims=(300, 400), critic_hidden_dims=(300, 400), qf_lr=1e-3, cql_lagrange=True,
+                             cql_target_action_gap=5.0)
+        training_drift(cql, paths, steps=opts.drift_steps, batch_size=opts.drift_batch_size, **robomimic_net)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,9 @@
    at a time (same model, same seeds), in fp32 and bf16. The model is the trained one of a dt.py or
    fdt.py run given by `--run-dir`, else an untrained one. Prefer a trained one: an untrained policy
    falls within a few dozen steps, while the windows are still short and few envs are left to batch.
+3. dt.py's grad steps/s over `--drift-steps` steps on the `--dataset` file and the shared Lift and
+   Can files beside it, with the same net (K = 1, robomimic's default; batch `--drift-batch-size`),
+   each as a ratio to the first file's (target >= 0.8), and over the first 1000 steps.
 """
 
 import argparse
@@ -29,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 import dt  # noqa: E402
+from fixtures import training_drift  # noqa: E402
 
 
 class MHABlock(nn.Module):
@@ -104,6 +108,9 @@ def main():
     parser.add_argument("--skip-eval", action="store_true")
     parser.add_argument("--skip-train", action="store_true")
     parser.add_argument("--run-dir", help="a dt.py/fdt.py run folder: evaluate its trained model (and use its dataset)")
+    parser.add_argument("--skip-drift", action="store_true")
+    parser.add_argument("--drift-steps", type=int, default=6000)
+    parser.add_argument("--drift-batch-size", type=int, default=64)
     args = parser.parse_args()
     device, K = torch.device(args.device), args.context_len
     torch.manual_seed(0)
@@ -117,6 +124,11 @@ def main():
         train_speed(data, tensors, K, args, device)
     if not args.skip_eval:
         eval_speed(data, K, args, config, device)
+    if not args.skip_drift:
+        folder = Path(args.dataset).parent
+        paths = [args.dataset] + [str(folder / f) for f in ("lift_mg_like.hdf5", "can_mg_like.hdf5") if (folder / f).exists()]
+        training_drift(dt, paths, steps=args.drift_steps, context_len=1, batch_size=args.drift_batch_size,
+                       device=args.device)
 
 
 def train_speed(data, tensors, K, args, device):
@@ -153,7 +165,7 @@ def eval_speed(data, K, args, config, device):
     for precision in ("fp32", "bf16"):
         wall = {}
         for num_envs in (args.episodes, 1):
-            envs = data.make_envs(num_envs)
+            envs = data.make_envs(num_envs, workers=0)  # batching alone, without worker processes
             t0 = time.perf_counter()
             returns, _ = dt.evaluate(model, envs, data, args.episodes, 0, target, scale, K, device, precision)
             wall[num_envs] = time.perf_counter() - t0

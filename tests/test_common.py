@@ -590,7 +590,7 @@ def test_d4rl_env_from_name_attr_or_override(tmp_path):
 
 def test_robomimic_env_is_created_and_steps(robomimic_file):
     ds = common.load_dataset(str(robomimic_file))
-    envs = ds.make_envs(1)
+    envs = ds.make_envs(1, workers=0)
     try:
         robosuite_env = envs.envs[0].env
         assert type(robosuite_env).__name__ == "Lift"
@@ -688,6 +688,86 @@ def test_batched_envs_same_seeds_same_episodes_robomimic(robomimic_file):
     np.testing.assert_array_equal(obs_a, obs_c)
     assert not np.allclose(obs_a[0], obs_b[0])  # another seed places the cube elsewhere
     envs.close()
+
+
+def _play_policy(envs, seeds, steps, act_dim, seed=0):
+    """Roll out a fixed random linear policy (actions depend on the observations, so a difference
+    anywhere shows up later): every observation, reward, done and success of every step."""
+    rng = np.random.default_rng(seed)
+    obs = envs.reset(seeds)
+    weights = rng.standard_normal((obs.shape[1], act_dim)) * 0.3
+    trail = [obs.copy()]
+    for _ in range(steps):
+        obs, rewards, done = envs.step(np.tanh(obs @ weights))
+        trail.append(np.concatenate([obs, rewards[:, None], done[:, None]], axis=1))
+    return trail, envs.returns.copy(), envs.successes.copy()
+
+
+@pytest.mark.parametrize("layout", ["d4rl", "robomimic"])
+def test_eval_workers_play_the_same_episodes_as_this_process(layout, d4rl_file, robomimic_file):
+    """Envs stepped in 2 worker processes (env i in worker i % 2) give the same episodes as in this
+    process, for a full round and for a round with fewer seeds than envs."""
+    ds = common.load_dataset(str(d4rl_file if layout == "d4rl" else robomimic_file))
+    num_envs, steps = (5, 120) if layout == "d4rl" else (3, 25)
+    here, there = ds.make_envs(num_envs, workers=0), ds.make_envs(num_envs, workers=2)
+    try:
+        assert len(there.workers) == 2 and not there.envs and there.action_space == here.action_space
+        for seeds in (list(range(20, 20 + num_envs)), [7, 3]):
+            trail_a, returns_a, successes_a = _play_policy(here, seeds, steps, ds.act_dim)
+            trail_b, returns_b, successes_b = _play_policy(there, seeds, steps, ds.act_dim)
+            for a, b in zip(trail_a, trail_b):
+                np.testing.assert_array_equal(a, b)
+            np.testing.assert_array_equal(returns_a, returns_b)
+            np.testing.assert_array_equal(successes_a, successes_b)
+            assert len({tuple(row) for row in trail_a[1][:, :3]}) == len(seeds)  # the seeds differ
+        if layout == "d4rl":
+            assert trail_a[-1][:, -1].any()  # some hoppers fell: ended envs were frozen on both sides
+    finally:
+        here.close(), there.close()
+
+
+def test_eval_workers_default_per_benchmark(d4rl_file, robomimic_file, monkeypatch):
+    monkeypatch.setattr(common.os, "sched_getaffinity", lambda pid: {0, 1, 2})
+    assert common.default_eval_workers("robomimic") == 3 and common.default_eval_workers("d4rl") == 0
+    hopper = common.load_dataset(str(d4rl_file)).make_envs(2)
+    assert not hopper.workers and len(hopper.envs) == 2
+    hopper.close()
+    lift = common.load_dataset(str(robomimic_file)).make_envs(2)  # no more workers than envs
+    assert len(lift.workers) == 2
+    lift.close()
+    assert all(not process.is_alive() for _, process in lift.workers) and not lift.workers
+
+
+def test_a_dead_eval_worker_is_a_clear_error(d4rl_file):
+    import os
+    import signal
+    import time
+
+    ds = common.load_dataset(str(d4rl_file))
+    envs = ds.make_envs(4, workers=2)
+    envs.reset([0, 1, 2, 3])
+    process = envs.workers[1][1]
+    os.kill(process.pid, signal.SIGKILL)
+    start = time.perf_counter()
+    with pytest.raises(DatasetError) as excinfo:
+        envs.step(np.zeros((4, 3)))
+    assert time.perf_counter() - start < 10
+    assert one_line(excinfo) == ("evaluation worker 1 of Hopper-v4 (envs [1, 3]) died (exit code -9); "
+                                 "--eval-workers 0 steps the envs in this process")
+    assert not envs.workers and not process.is_alive()
+
+
+def test_an_error_in_an_eval_worker_names_it(d4rl_file):
+    import functools
+
+    make_env = functools.partial(common._make_batch_env, "d4rl", "NoSuchEnv-v0", None, np.zeros((1, 11)))
+    with pytest.raises(DatasetError) as excinfo:
+        common.BatchedEnvs.in_workers(make_env, 3, 2, "NoSuchEnv-v0")
+    assert one_line(excinfo).startswith("evaluation worker 0 of NoSuchEnv-v0 (envs [0, 2]) NameNotFound: ")
+    # the data check of env 0 runs in its worker and its own message arrives as it is
+    wrong = common.load_dataset(str(d4rl_file), env="walker2d")
+    with pytest.raises(DatasetError, match="Walker2d-v4 observations have 17 dims but the data has 11"):
+        wrong.make_envs(2, workers=2)
 
 
 # ---------------------------------------------------------------------------------------------
