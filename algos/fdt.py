@@ -298,8 +298,8 @@ def save_atomic(path: Path, write) -> None:
 
 
 def main(args: Args):
-    # flush subnormal floats to 0: x86 CPUs compute on them many times slower, and weights fed by
-    # robomimic states near 0 (1e-33) decay into that range under weight decay
+    # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 CPUs compute
+    # on them many times slower, and robomimic states near 0 (1e-33) drive weights and Adam's state there
     torch.set_flush_denormal(True)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)

@@ -270,8 +270,8 @@ def training_drift(module, paths, steps=6000, first=1000, **args):
         row = []
         for n in (first, steps):
             with tempfile.TemporaryDirectory() as tmp:
-                run = module.Args(dataset=str(path), device="cpu", epochs=1, steps_per_epoch=n, final_eval_episodes=1,
-                                  eval_envs=1, eval_workers=0, run_dir=f"{tmp}/run", **args)
+                run = module.Args(**{"device": "cpu", **args}, dataset=str(path), epochs=1, steps_per_epoch=n,
+                                  final_eval_episodes=1, eval_envs=1, eval_workers=0, run_dir=f"{tmp}/run")
                 row.append(module.main(run)["grad_steps_per_s"])
         rates[path] = row
     base = rates[paths[0]][1]

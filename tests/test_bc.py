@@ -191,3 +191,21 @@ def test_track_logs_to_wandb_offline(d4rl_file, tmp_path, monkeypatch):
     bc.main(tiny(bc, d4rl_file, tmp_path / "run", epochs=1, track=True))
     runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
+
+
+@pytest.mark.parametrize("name", ["bc", "fbc", "cql", "dt", "fdt"])
+def test_every_script_flushes_subnormal_floats(name, d4rl_file, tmp_path):
+    """Subnormal floats (robomimic states near 0 drive weights and Adam's state there) are many times
+    slower on x86 CPUs; each script's main turns flushing them to 0 on for its process."""
+    import importlib
+
+    module = importlib.import_module(name)
+    subnormal = torch.tensor([1e-39])
+    torch.set_flush_denormal(False)
+    assert (subnormal * 1.0).item() != 0.0
+    fields = dict(dataset=str(d4rl_file), run_dir=str(tmp_path / "run"), device="cpu", epochs=1, steps_per_epoch=1,
+                  batch_size=8, eval_episodes=1, final_eval_episodes=1, eval_envs=1)
+    if name == "cql":
+        fields.update(actor_hidden_dims=(16,), critic_hidden_dims=(16,))
+    module.main(module.Args(**fields))
+    assert (subnormal * 1.0).item() == 0.0
