@@ -126,6 +126,9 @@ def evaluate(actor, envs, data, num_episodes, seed, device):
     """Play episodes seeded seed, seed+1, ... (the first `num_episodes` started, in rounds of
     envs.num_envs); returns each episode's env return and score."""
     actor.eval()
+    threads = torch.get_num_threads()
+    if envs.workers:  # the cores step the envs; more torch threads here only compete with them (measured)
+        torch.set_num_threads(1)
     returns, scores = [], []
     for first in range(0, num_episodes, envs.num_envs):
         seeds = list(range(seed + first, seed + min(first + envs.num_envs, num_episodes)))
@@ -135,6 +138,7 @@ def evaluate(actor, envs, data, num_episodes, seed, device):
             obs, _, done = envs.step(action)
         returns.append(envs.returns.copy())
         scores.append(data.score(envs.returns, envs.successes))
+    torch.set_num_threads(threads)
     actor.train()
     return np.concatenate(returns), np.concatenate(scores)
 

@@ -260,6 +260,9 @@ def evaluate(model, envs, data, num_episodes, seed, target_return, rtg_scale, co
     sparse reward is subtracted.
     """
     model.eval()
+    threads = torch.get_num_threads()
+    if envs.workers:  # the cores step the envs; more torch threads here only compete with them (measured)
+        torch.set_num_threads(1)
     subtract_rewards = data.benchmark == "robomimic"
     K = context_len
     returns, scores = [], []
@@ -286,6 +289,7 @@ def evaluate(model, envs, data, num_episodes, seed, target_return, rtg_scale, co
             t += 1
         returns.append(envs.returns.copy())
         scores.append(data.score(envs.returns, envs.successes))
+    torch.set_num_threads(threads)
     model.train()
     return np.concatenate(returns), np.concatenate(scores)
 

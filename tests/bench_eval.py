@@ -60,7 +60,7 @@ def main():
         print(f"\n{data.name} ({data.benchmark}): {opts.episodes} episodes, {min(50, opts.episodes)} envs at once, "
               f"default --eval-workers {default}")
         seconds, reference = {}, None
-        for workers in opts.workers:
+        for workers in sorted(opts.workers, reverse=True):  # workers first: their memory goes when they exit
             start = time.perf_counter()
             envs = data.make_envs(min(50, opts.episodes), workers)
             made = time.perf_counter() - start

@@ -200,8 +200,8 @@ def test_every_script_flushes_subnormal_floats(name, d4rl_file, tmp_path):
     import importlib
 
     module = importlib.import_module(name)
-    subnormal = torch.tensor([1e-39])
     torch.set_flush_denormal(False)
+    subnormal = torch.tensor([1e-39])  # made after the flag is off: made while on, it would be stored as 0
     assert (subnormal * 1.0).item() != 0.0
     fields = dict(dataset=str(d4rl_file), run_dir=str(tmp_path / "run"), device="cpu", epochs=1, steps_per_epoch=1,
                   batch_size=8, eval_episodes=1, final_eval_episodes=1, eval_envs=1)
