@@ -201,7 +201,8 @@ def main(args: Args):
         print(f"resuming {run_dir} after epoch {start_epoch}")
     run_dir.mkdir(parents=True, exist_ok=True)
     config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
-              "num_transitions": len(data.observations), "normalize_states": normalize}
+              "num_transitions": len(data.observations), "normalize_states": normalize,
+              "eval_workers": len(envs.workers)}
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:
         import wandb

@@ -362,8 +362,8 @@ def main(args: Args):
     run_dir.mkdir(parents=True, exist_ok=True)
     config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
               "num_transitions": len(data.observations), "normalize_states": normalize, "context_len": K,
-              "rtg_scale": rtg_scale, "target_return": targets,
-              "last_timestep": int(model.last_timestep)}
+              "rtg_scale": rtg_scale, "target_return": targets, "last_timestep": int(model.last_timestep),
+              "eval_workers": len(envs.workers)}
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:
         import wandb

@@ -294,6 +294,8 @@ def test_tiny_run_robomimic(module, robomimic_file, tmp_path):
     summary = module.main(args)
     check_run(tmp_path / "run", summary)
     assert summary["context_len"] == 1 and summary["target_return"] == [1.0]
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["eval_workers"] == 1  # robomimic: one per usable CPU, at most one per env (eval_envs=1)
     assert summary["num_trajectories"] == (6 if module is dt else 4)  # fdt: the successful demos
     assert 0 <= summary["final_score"] <= 1
 
