@@ -582,7 +582,10 @@ def _env_worker(conn, make_env: Callable[[int], gym.Env], indices: list) -> None
             if call == "close":
                 return
     except BaseException as err:  # the parent raises it, naming the env
-        conn.send(("error", err if isinstance(err, DatasetError) else f"{type(err).__name__}: {err}"))
+        try:
+            conn.send(("error", err if isinstance(err, DatasetError) else f"{type(err).__name__}: {err}"))
+        except OSError:  # the parent is gone (Ctrl-C reaches every process of the group)
+            pass
 
 
 class BatchedEnvs:
