@@ -53,8 +53,8 @@ class Args:
     """units per hidden layer"""
     num_layers: int = 2
     """hidden layers"""
-    normalize_states: Optional[bool] = None
-    """standardize states with the dataset mean/std (default: on for D4RL, off for robomimic)"""
+    normalize_states: bool = True
+    """standardize states with the dataset mean/std (robomimic too: closer to the paper than raw states, README)"""
     eval_every: int = 10
     """evaluate every this many epochs (and always after the last)"""
     eval_episodes: int = 50
@@ -151,9 +151,8 @@ def main(args: Args):
         return json.loads((run_dir / "summary.json").read_text())
     if checkpoint_path.exists() and not args.resume:
         sys.exit(f"error: {run_dir} holds a run already: pass --resume to continue it, or delete the folder")
-    normalize = args.normalize_states if args.normalize_states is not None else data.benchmark == "d4rl"
-    obs_mean = data.observations.mean(0) if normalize else np.zeros(data.obs_dim)
-    obs_std = data.observations.std(0) + 1e-3 if normalize else np.ones(data.obs_dim)
+    obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
+    obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
     print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
     observations = torch.as_tensor(data.observations, device=device)
     actions = torch.as_tensor(data.actions, device=device)
@@ -182,8 +181,7 @@ def main(args: Args):
         print(f"resuming {run_dir} after epoch {start_epoch}")
     run_dir.mkdir(parents=True, exist_ok=True)
     config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
-              "num_transitions": len(data.observations), "normalize_states": normalize,
-              "eval_workers": len(envs.workers)}
+              "num_transitions": len(data.observations), "eval_workers": len(envs.workers)}
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:
         import wandb
