@@ -5,18 +5,27 @@
 #   bash benchmark.sh --quick                          # CPU profile, about 4 min on 2 cores (see below)
 #   ALGOS="bc fbc" SEEDS="0 1" bash benchmark.sh -- --device cuda --track
 #   DATASETS="/data/hopper_medium_replay.hdf5 lift-mg" bash benchmark.sh --dry-run
+#   bash benchmark.sh --launcher slurm --dry-run       # print the SLURM batch script, submit nothing
+#   SBATCH_ARGS="--partition=gpu --gres=gpu:1 --time=04:00:00" JOBS=40 bash benchmark.sh --launcher slurm -- --device cuda
 #
 # Settings (environment variable, or the flag beside it; a flag wins over the variable):
 #   ALGOS     --algos "A B"      algorithms, each an algos/<name>.py   (default: bc cql dt fbc fdt)
 #   DATASETS  --datasets "D ..." registered names or .hdf5 paths      (default: the 9 D4RL + 2 robomimic sets)
 #   SEEDS     --seeds "0 1 ..."  seeds                                 (default: 0 1 2 3 4)
 #   JOBS      --jobs N           runs at once                          (default: 1; quick profile: 2)
+#                                (slurm: the array's cap on tasks at once; default: no cap)
+#   LAUNCHER  --launcher L       local (this machine) or slurm (one sbatch array task per run)
+#   GPUS      --gpus "0 1 ..."   local: GPU ids to spread the runs over, each run pinned to one
+#                                (CUDA_VISIBLE_DEVICES); default: the GPUs nvidia-smi lists when JOBS > 1
+#   SBATCH_ARGS --sbatch-args "" slurm: sbatch options for every task and the report job, after the
+#                                defaults below (so they win): partition, --gres=gpu:1, --account, ...
 #   RUNS      --runs DIR         root of the run folders               (default: runs)
 #   RESULTS   --results DIR      where report.py writes tables/curves  (default: results)
 #   PROFILE   --profile P        paper (each script's defaults = the paper config) or quick;
 #                                --quick is --profile quick
 #   PYTHON                       interpreter                           (default: python)
-#   OMP_NUM_THREADS              threads per run (default with JOBS > 1: cores / JOBS)
+#   OMP_NUM_THREADS              threads per run (default with JOBS > 1: cores / JOBS, each run pinned
+#                                to its own cores; slurm: the task's --cpus-per-task)
 #             --dry-run          print the commands that would run, run nothing
 #             --no-report        do not run report.py at the end
 #   Everything after `--` is passed to every script, after the profile's flags (so it overrides them).
@@ -26,6 +35,18 @@
 # is skipped; one with a checkpoint.pt but no summary.json (interrupted) is continued with --resume.
 # A failed run does not stop the others; failures are listed at the end with their logs, and the
 # exit status is 1 if any run failed.
+#
+# SLURM (--launcher slurm): one `sbatch --array` job over the runs still to do, one task per run, each
+# running the command the local launcher would (same run folder, log.txt, --resume when interrupted),
+# then a report job (afterany) that runs report.py and lists the runs that failed. The batch script is
+# written to $RUNS/slurm/ (its output per task: $RUNS/slurm/<job>_<task>.out). Task defaults:
+#   --cpus-per-task=4 --mem=16G --time=12:00:00 --requeue --signal=B:USR1@180
+# A task near its time limit gets USR1: the script stops (exit 75), keeping the checkpoint it writes
+# every epoch, and the task puts itself back in the queue (scontrol requeue; SLURM holds a requeued
+# job ~2 minutes before it may start again); a preempted task (SIGTERM) is requeued by SLURM. Either
+# way the next start continues with --resume and ends with the numbers of an uninterrupted run. A run
+# that fails for another reason fails once and is listed by the report job. Submitting the same sweep
+# again submits only the runs that are neither finished nor queued/running.
 set -u
 {  # bash reads this block whole before running it: editing the file cannot derail a sweep in progress
 
@@ -67,6 +88,7 @@ usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
 die() { echo "benchmark.sh: $*" >&2; exit 2; }
 
 DRY_RUN=0 REPORT=1 EXTRA=()
+STOPPED_EXIT=75  # what a script exits with when a signal stopped it (algos/*.py): resume, not failure
 while [ $# -gt 0 ]; do
     case "$1" in
         --algos)     [ $# -ge 2 ] || die "$1 needs a value"; ALGOS="$2"; shift 2 ;;
@@ -76,6 +98,9 @@ while [ $# -gt 0 ]; do
         --runs)      [ $# -ge 2 ] || die "$1 needs a value"; RUNS="$2"; shift 2 ;;
         --results)   [ $# -ge 2 ] || die "$1 needs a value"; RESULTS="$2"; shift 2 ;;
         --profile)   [ $# -ge 2 ] || die "$1 needs a value"; PROFILE="$2"; shift 2 ;;
+        --launcher)  [ $# -ge 2 ] || die "$1 needs a value"; LAUNCHER="$2"; shift 2 ;;
+        --gpus)      [ $# -ge 2 ] || die "$1 needs a value"; GPUS="$2"; shift 2 ;;
+        --sbatch-args) [ $# -ge 2 ] || die "$1 needs a value"; SBATCH_ARGS="$2"; shift 2 ;;
         --quick)     PROFILE=quick; shift ;;
         --dry-run)   DRY_RUN=1; shift ;;
         --no-report) REPORT=0; shift ;;
@@ -87,12 +112,24 @@ done
 
 PROFILE="${PROFILE:-paper}"
 case "$PROFILE" in
-    paper) ALGOS="${ALGOS:-$PAPER_ALGOS}" DATASETS="${DATASETS:-$PAPER_DATASETS}" SEEDS="${SEEDS:-0 1 2 3 4}" JOBS="${JOBS:-1}" ;;
+    paper) ALGOS="${ALGOS:-$PAPER_ALGOS}" DATASETS="${DATASETS:-$PAPER_DATASETS}" SEEDS="${SEEDS:-0 1 2 3 4}" ;;
     quick) ALGOS="${ALGOS:-$QUICK_ALGOS}" DATASETS="${DATASETS:-$QUICK_DATASETS}" SEEDS="${SEEDS:-$QUICK_SEEDS}" JOBS="${JOBS:-2}" ;;
     *) die "unknown profile '$PROFILE' (paper or quick)" ;;
 esac
+LAUNCHER="${LAUNCHER:-local}"
+case "$LAUNCHER" in
+    local) JOBS="${JOBS:-1}" ;;
+    slurm) JOBS="${JOBS:-0}"  # 0: no cap on the array's tasks at once
+           [[ "$JOBS" =~ ^[0-9]+$ ]] || die "JOBS must be a non-negative integer, got '$JOBS'"
+           [ "$DRY_RUN" = 1 ] || command -v sbatch > /dev/null || die "--launcher slurm: no sbatch on PATH (run it on a SLURM login node)" ;;
+    *) die "unknown launcher '$LAUNCHER' (local or slurm)" ;;
+esac
 RUNS="${RUNS:-runs}" RESULTS="${RESULTS:-results}" PYTHON="${PYTHON:-python}"
-[[ "$JOBS" =~ ^[1-9][0-9]*$ ]] || die "JOBS must be a positive integer, got '$JOBS'"
+if [ "$LAUNCHER" = slurm ]; then  # tasks and the report job may start in another folder, on another node
+    RUNS="$(realpath -m "$RUNS")" RESULTS="$(realpath -m "$RESULTS")"
+    [[ "$PYTHON" == */* ]] || PYTHON="$(command -v "$PYTHON")" || die "no $PYTHON on PATH"
+fi
+[ "$LAUNCHER" = slurm ] || [[ "$JOBS" =~ ^[1-9][0-9]*$ ]] || die "JOBS must be a positive integer, got '$JOBS'"
 read -r -a ALGO_LIST <<< "$(echo $ALGOS)"
 read -r -a DATASET_LIST <<< "$(echo $DATASETS)"
 read -r -a SEED_LIST <<< "$(echo $SEEDS)"
@@ -125,12 +162,26 @@ done
 
 export PYTHONUNBUFFERED="${PYTHONUNBUFFERED:-1}"  # logs are live, and complete when a run is killed
 
-# Several runs at once on a CPU: one BLAS/OpenMP pool each, sized to share the cores
-if [ "$JOBS" -gt 1 ] && [ -z "${OMP_NUM_THREADS:-}" ] && [ "$DRY_RUN" = 0 ]; then
-    threads=$(( $(nproc 2>/dev/null || echo 1) / JOBS )); export OMP_NUM_THREADS=$(( threads > 0 ? threads : 1 ))
-fi
+run_in_dir() {  # dir command: run it with its output appended to dir/log.txt, and --resume when dir holds a
+                # checkpoint; a TERM or USR1 to this shell is passed on to the script; returns its status
+    local dir="$1" cmd="$2" child="" signalled=0 rc
+    [ -f "$dir/checkpoint.pt" ] && cmd+=" --resume"
+    mkdir -p "$dir"
+    echo "=== $(date '+%F %T') $(hostname): $cmd" >> "$dir/log.txt"
+    trap 'signalled=1; [ -n "$child" ] && kill -TERM "$child" 2>/dev/null' TERM
+    trap 'signalled=1; GOT_USR1=1; [ -n "$child" ] && kill -USR1 "$child" 2>/dev/null' USR1
+    eval "exec $cmd" >> "$dir/log.txt" 2>&1 < /dev/null &  # exec: $! is the script itself
+    child=$!
+    while :; do  # a trapped signal ends `wait` early: wait again, for the script's own status
+        wait "$child"; rc=$?
+        kill -0 "$child" 2>/dev/null || break
+    done
+    trap - TERM USR1
+    if [ "$signalled" = 1 ] || [ "$rc" = "$STOPPED_EXIT" ]; then echo "=== stopped" >> "$dir/log.txt"; fi
+    return "$rc"
+}
 
-# The run list: one line of command per run still to do
+# The run list: the command of each run still to do (run_in_dir adds --resume when it starts)
 declare -a RUN_DIRS=() RUN_CMDS=()
 skipped=0
 for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has every method on its first seeds
@@ -144,25 +195,145 @@ for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has
                 continue
             fi
             cmd=("$PYTHON" "$HERE/algos/$algo.py" --dataset "$d" --seed "$seed" --run-dir "$run_dir")
-            [ -f "$run_dir/checkpoint.pt" ] && cmd+=(--resume)
             [ "$PROFILE" = quick ] && read -r -a flags <<< "$(quick_flags "$algo" "$name")" && cmd+=("${flags[@]}")
             cmd+=("${EXTRA[@]}")
             RUN_DIRS+=("$run_dir")
-            RUN_CMDS+=("$(printf '%q ' "${cmd[@]}")")
+            cmd="$(printf '%q ' "${cmd[@]}")"
+            RUN_CMDS+=("${cmd% }")
         done
     done
 done
+
+squote() { printf "'%s'" "${1//\'/\'\\\'\'}"; }  # one word, quoted for bash
+
+slurm_script() {  # the sweep's batch script: task k runs RUN_CMDS[k] in RUN_DIRS[k]; `report` as $1 is the report job
+    cat << EOF
+#!/usr/bin/env bash
+# A sweep of benchmark.sh, $(date '+%F %T'): ${#RUN_DIRS[@]} runs. benchmark.sh --launcher slurm submits it as
+#   sbatch --array=0-$(( ${#RUN_DIRS[@]} - 1 ))[%JOBS] <this file>                  task k: run k below
+#   sbatch --dependency=afterany:<array job> <this file> report  the tables, and the runs that did not finish
+# Options given to sbatch (SBATCH_ARGS) win over these defaults.
+#SBATCH --job-name=sparse-dt-vs-fbc
+#SBATCH --cpus-per-task=4
+#SBATCH --mem=16G
+#SBATCH --time=12:00:00
+#SBATCH --requeue
+#SBATCH --signal=B:USR1@180
+#SBATCH --open-mode=append
+set -u
+STOPPED_EXIT=$STOPPED_EXIT
+RUN_DIRS=(
+$(for d in "${RUN_DIRS[@]}"; do echo "    $(squote "$d")"; done)
+)
+RUN_CMDS=(
+$(for c in "${RUN_CMDS[@]}"; do echo "    $(squote "$c")"; done)
+)
+
+$(declare -f run_in_dir)
+
+if [ "\${1:-}" = report ]; then
+    unfinished=0
+    for dir in "\${RUN_DIRS[@]}"; do
+        [ -f "\$dir/summary.json" ] && continue
+        [ "\$unfinished" = 0 ] && echo "Runs that did not finish (the end of each log):"
+        echo "  \$dir/log.txt"; tail -n 3 "\$dir/log.txt" 2> /dev/null | sed 's/^/      /'
+        unfinished=\$((unfinished + 1))
+    done
+    echo "sweep: \$(( \${#RUN_DIRS[@]} - unfinished )) of \${#RUN_DIRS[@]} runs finished"
+    $(squote "$PYTHON") $(squote "$HERE/report.py") --runs $(squote "$RUNS") --out $(squote "$RESULTS") --expected-seeds ${#SEED_LIST[@]} \\
+        && echo "report: done"
+    exit
+fi
+
+export PYTHONUNBUFFERED=1 OMP_NUM_THREADS="\${SLURM_CPUS_PER_TASK:-1}"
+dir="\${RUN_DIRS[\$SLURM_ARRAY_TASK_ID]}"
+[ -f "\$dir/summary.json" ] && { echo "\$dir is finished already"; exit 0; }
+GOT_USR1=0
+run_in_dir "\$dir" "\${RUN_CMDS[\$SLURM_ARRAY_TASK_ID]}"
+rc=\$?
+if [ "\$rc" = "\$STOPPED_EXIT" ] && [ "\$GOT_USR1" = 1 ]; then  # the time limit is near: back in the queue
+    echo "=== requeued: the next start resumes" >> "\$dir/log.txt"
+    scontrol requeue "\${SLURM_ARRAY_JOB_ID}_\${SLURM_ARRAY_TASK_ID}"
+fi
+exit "\$rc"
+EOF
+}
+
+submit_slurm() {  # the run list as one sbatch array, less the runs an earlier submission still has queued or running
+    local active="" i marker n jobid report_id script array
+    local -a dirs=() cmds=() sbatch_args=()
+    [ "$DRY_RUN" = 1 ] || active=" $(squeue -h -r -o %i 2> /dev/null | tr '\n' ' ') "
+    for i in "${!RUN_DIRS[@]}"; do
+        marker="${RUN_DIRS[$i]}/slurm_task"
+        if [ -f "$marker" ] && [[ "$active" == *" $(cat "$marker") "* ]]; then
+            echo "# skip ${RUN_DIRS[$i]} (queued or running: SLURM task $(cat "$marker"))"
+            skipped=$((skipped + 1))
+            continue
+        fi
+        dirs+=("${RUN_DIRS[$i]}") cmds+=("${RUN_CMDS[$i]}")
+    done
+    RUN_DIRS=("${dirs[@]}") RUN_CMDS=("${cmds[@]}")
+    n=${#RUN_DIRS[@]}
+    array="0-$((n - 1))"; [ "$JOBS" -gt 0 ] && array+="%$JOBS"
+    read -r -a sbatch_args <<< "${SBATCH_ARGS:-}"
+    if [ "$DRY_RUN" = 1 ]; then
+        [ "$n" -gt 0 ] && slurm_script
+        echo "# $n to submit: sbatch --array=$array --output=$RUNS/slurm/%A_%a.out ${sbatch_args[*]} <the script above>; $skipped finished (profile $PROFILE)"
+        return 0
+    fi
+    if [ "$n" = 0 ]; then
+        echo "nothing to submit: $skipped runs finished or queued"
+        return 0
+    fi
+    mkdir -p "$RUNS/slurm"
+    script="$RUNS/slurm/sweep_$(date +%Y%m%d_%H%M%S)_$$.sbatch"
+    slurm_script > "$script"
+    jobid="$(sbatch --parsable --array="$array" --output="$RUNS/slurm/%A_%a.out" "${sbatch_args[@]}" "$script")" \
+        || die "sbatch refused the sweep (its script: $script)"
+    jobid="${jobid%%;*}"
+    for i in "${!RUN_DIRS[@]}"; do mkdir -p "${RUN_DIRS[$i]}"; echo "${jobid}_$i" > "${RUN_DIRS[$i]}/slurm_task"; done
+    report_id="$(sbatch --parsable --dependency="afterany:$jobid" --job-name=sparse-dt-vs-fbc-report --no-requeue \
+        --cpus-per-task=1 --mem=4G --time=01:00:00 --output="$RUNS/slurm/report_%j.out" "${sbatch_args[@]}" "$script" report)" \
+        || die "sbatch refused the report job (the sweep is submitted as job $jobid)"
+    report_id="${report_id%%;*}"
+    echo "submitted $n runs as array job $jobid ($script), $skipped finished or queued"
+    echo "report job $report_id after all tasks end: tables in $RESULTS, its output in $RUNS/slurm/report_$report_id.out"
+    echo "watch: squeue -j $jobid; sacct -j $jobid; each run's log.txt"
+}
+
+if [ "$LAUNCHER" = slurm ]; then
+    submit_slurm
+    exit
+fi
 total=${#RUN_CMDS[@]}
 
 if [ "$DRY_RUN" = 1 ]; then
-    for c in "${RUN_CMDS[@]}"; do echo "${c% }"; done
+    for i in "${!RUN_CMDS[@]}"; do
+        [ -f "${RUN_DIRS[$i]}/checkpoint.pt" ] && echo "${RUN_CMDS[$i]} --resume" || echo "${RUN_CMDS[$i]}"
+    done
     echo "# $total to run, $skipped finished (profile $PROFILE, JOBS=$JOBS)"
     exit 0
 fi
 
-# The job pool: at most JOBS runs at once; each writes its exit status beside its log
+# Several runs at once: each on its own share of the cores (one BLAS/OpenMP pool each, and the cores that
+# its evaluation workers count), and, with several GPUs, on one GPU, round robin over the free ones
+declare -a CPU_LIST=() GPU_LIST=()
+if [ "$JOBS" -gt 1 ]; then
+    read -r -a CPU_LIST <<< "$("$PYTHON" -c 'import os; print(*sorted(os.sched_getaffinity(0)))' 2>/dev/null)"
+    CPUS_PER_RUN=$(( ${#CPU_LIST[@]} / JOBS ))
+    [ -z "${OMP_NUM_THREADS:-}" ] && export OMP_NUM_THREADS=$(( CPUS_PER_RUN > 0 ? CPUS_PER_RUN : 1 ))
+    command -v taskset > /dev/null && [ "$CPUS_PER_RUN" -gt 0 ] || CPU_LIST=()
+fi
+if [ -n "${GPUS:-}" ]; then
+    read -r -a GPU_LIST <<< "$GPUS"
+elif [ "$JOBS" -gt 1 ] && command -v nvidia-smi > /dev/null; then
+    num_gpus=$(nvidia-smi -L 2>/dev/null | grep -c '^GPU')
+    [ "$num_gpus" -gt 1 ] && read -r -a GPU_LIST <<< "$(seq 0 $((num_gpus - 1)))"
+fi
+
+# The job pool: at most JOBS runs at once, in slots 0..JOBS-1; each writes its exit status beside its log
 STATUS_DIR="$(mktemp -d)"
-declare -a PIDS=()
+declare -a PIDS=() SLOT_RUN=()
 stop() {
     echo "benchmark.sh: interrupted; stopping ${#PIDS[@]} running job(s) (rerun to resume them)" >&2
     for pid in "${PIDS[@]}"; do kill -TERM "$pid" 2>/dev/null; done
@@ -170,17 +341,16 @@ stop() {
 }
 trap stop INT TERM
 
-run_one() {  # index: run RUN_CMDS[index] with its output in <run_dir>/log.txt
-    local i="$1" dir="${RUN_DIRS[$1]}" rc
-    mkdir -p "$dir"
-    { echo "=== $(date '+%F %T') $(hostname): ${RUN_CMDS[$i]}"; } >> "$dir/log.txt"
-    eval "exec ${RUN_CMDS[$i]}" >> "$dir/log.txt" 2>&1 < /dev/null &  # exec: $! is the script itself
-    local child=$!
-    trap 'kill -TERM "$child" 2>/dev/null; wait "$child"; echo "=== stopped" >> "$dir/log.txt"; exit 143' TERM
-    wait "$child"
+run_one() {  # index slot: run RUN_CMDS[index] on the slot's cores and GPU; its status goes to STATUS_DIR
+    local i="$1" slot="$2" rc
+    if [ ${#CPU_LIST[@]} -gt 0 ] && [ "$slot" -lt "$JOBS" ]; then
+        taskset -pc "$(IFS=,; echo "${CPU_LIST[*]:$((slot * CPUS_PER_RUN)):$CPUS_PER_RUN}")" $BASHPID > /dev/null
+    fi
+    [ ${#GPU_LIST[@]} -gt 0 ] && export CUDA_VISIBLE_DEVICES="${GPU_LIST[$((slot % ${#GPU_LIST[@]}))]}"
+    run_in_dir "${RUN_DIRS[$i]}" "${RUN_CMDS[$i]}"
     rc=$?
     echo "$rc" > "$STATUS_DIR/$i"
-    echo "[$(date '+%T')] done ($rc) $dir"
+    echo "[$(date '+%T')] done ($rc) ${RUN_DIRS[$i]}"
     return "$rc"
 }
 
@@ -188,8 +358,12 @@ sweep_start=$(date +%s)
 echo "$total runs to do, $skipped finished, $JOBS at once (profile $PROFILE)"
 for i in "${!RUN_CMDS[@]}"; do
     while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done
-    echo "[$(date '+%T')] start $((i + 1))/$total ${RUN_DIRS[$i]}"
-    run_one "$i" &
+    slot=0  # the first slot whose run has ended
+    while [ -n "${SLOT_RUN[$slot]:-}" ] && [ ! -f "$STATUS_DIR/${SLOT_RUN[$slot]}" ]; do slot=$((slot + 1)); done
+    SLOT_RUN[$slot]=$i
+    where=""; [ ${#GPU_LIST[@]} -gt 0 ] && where=" (GPU ${GPU_LIST[$((slot % ${#GPU_LIST[@]}))]})"
+    echo "[$(date '+%T')] start $((i + 1))/$total ${RUN_DIRS[$i]}$where"
+    run_one "$i" "$slot" &
     PIDS+=("$!")
 done
 wait

@@ -17,6 +17,7 @@ import http.client
 import json
 import os
 import re
+import signal
 import socket
 import urllib.error
 import urllib.request
@@ -573,6 +574,7 @@ _ENV_CALLS = {"reset": _reset_envs, "step": _step_envs, "close": _close_envs}
 
 def _env_worker(conn, make_env: Callable[[int], gym.Env], indices: list) -> None:
     """Body of a worker process: make envs `indices`, then answer (call, args) until "close"."""
+    signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # a run's stop signal is for its main process, which closes us
     try:
         envs = [make_env(i) for i in indices]
         conn.send(("ok", envs[0].action_space))

@@ -7,6 +7,7 @@ RL?". `fbc.py` is this file plus the filter (`diff algos/bc.py algos/fbc.py`).
 import csv
 import json
 import os
+import signal
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -129,8 +130,22 @@ def evaluate(actor, envs, data, num_episodes, seed, device):
 def save_atomic(path: Path, write) -> None:
     """Write through a temporary file and rename, so a kill never leaves half a file."""
     tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:  # a stop signal in the middle of write() leaves no .tmp behind
+        tmp.unlink(missing_ok=True)
+
+
+class Stopped(Exception):
+    """SIGUSR1 (what benchmark.sh's SLURM tasks get before their time limit) or SIGTERM (preemption, Ctrl-C of a sweep)."""
+
+
+STOPPED_EXIT = 75  # EX_TEMPFAIL, "try again later": benchmark.sh's SLURM task requeues a run that exits with it
+
+
+def raise_stopped(signum, frame):
+    raise Stopped(signal.Signals(signum).name)
 
 
 def main(args: Args):
@@ -241,12 +256,13 @@ def main(args: Args):
 
         if epoch % args.eval_every == 0 or epoch == args.epochs:
             row = log_eval(epoch, args.final_eval_episodes if epoch == args.epochs else args.eval_episodes)
-            clock["wall_s"] = wall_s()
             bar.write(f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}")
             save_atomic(run_dir / "evals.csv", write_evals)
-            ckpt = {"actor": actor.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                    "generator": generator.get_state(), "epoch": epoch, "evals": evals, "clock": clock, "wandb_id": wandb_id}
-            save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
+        # every epoch, not only at evaluations: a run stopped by its cluster loses at most one epoch
+        clock["wall_s"] = wall_s()
+        ckpt = {"actor": actor.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                "generator": generator.get_state(), "epoch": epoch, "evals": evals, "clock": clock, "wandb_id": wandb_id}
+        save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
     bar.close()
     envs.close()
 
@@ -268,7 +284,12 @@ def main(args: Args):
 
 if __name__ == "__main__":
     cli_args = tyro.cli(Args)
+    for stop_signal in (signal.SIGUSR1, signal.SIGTERM):  # stop where the run is; the last epoch's checkpoint stays
+        signal.signal(stop_signal, raise_stopped)
     try:
         main(cli_args)
     except common.DatasetError as err:
         sys.exit(f"error: {err}")
+    except Stopped as err:
+        print(f"\nstopped by {err}: --resume continues from the checkpoint of the last finished epoch", file=sys.stderr)
+        sys.exit(STOPPED_EXIT)
