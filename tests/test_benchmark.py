@@ -22,7 +22,7 @@ TINY = ["--epochs", "1", "--steps-per-epoch", "2", "--eval-episodes", "1", "--fi
 def bench(*args, cwd, env=None, timeout=120):
     full_env = {k: v for k, v in os.environ.items()
                 if k not in ("ALGOS", "DATASETS", "SEEDS", "JOBS", "RUNS", "RESULTS", "PROFILE")}
-    full_env.update(PYTHON=sys.executable, **(env or {}))
+    full_env.update({"PYTHON": sys.executable, **(env or {})})
     return subprocess.run(["bash", str(SCRIPT), *args], cwd=cwd, env=full_env, capture_output=True, text=True,
                           timeout=timeout)
 
@@ -175,3 +175,26 @@ def test_a_failed_run_is_reported_with_its_log_and_does_not_stop_the_others(tmp_
     assert f"exit 1: {tmp_path}/runs/bc__hopper_broken__s0  (log: {failed_log})" in proc.stdout
     assert "error:" in failed_log.read_text()
     assert (tmp_path / "runs" / "bc__hopper_tiny__s0" / "summary.json").exists()
+
+
+def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
+    # the interpreter named in PYTHON records where each run was placed, then is the real one
+    wrapper = tmp_path / "python"
+    wrapper.write_text("#!/usr/bin/env bash\n"
+                       f'echo "$CUDA_VISIBLE_DEVICES $({sys.executable} -c "import os; print(*sorted(os.sched_getaffinity(0)))")"'
+                       ' >> "$(dirname "$0")/placements.txt"\n'
+                       f'exec {sys.executable} "$@"\n')
+    wrapper.chmod(0o755)
+    env = {"ALGOS": "bc fbc", "DATASETS": str(d4rl_file), "SEEDS": "0 1", "JOBS": "2", "GPUS": "3 5",
+           "RUNS": str(tmp_path / "runs")}
+    proc = bench("--no-report", "--", *TINY, cwd=tmp_path, env={**env, "PYTHON": str(wrapper)}, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    starts = [line for line in proc.stdout.splitlines() if "] start " in line]
+    assert len(starts) == 4 and starts[0].endswith("(GPU 3)") and starts[1].endswith("(GPU 5)")
+    placements = [line.split(" ", 1) for line in (tmp_path / "placements.txt").read_text().splitlines()]
+    placements = [(gpu, set(cpus.split())) for gpu, cpus in placements if gpu]  # the scripts' own calls, not the probe
+    assert {gpu for gpu, _ in placements} == {"3", "5"}
+    cores = sorted(os.sched_getaffinity(0))
+    if len(cores) >= 2:  # two runs at once: each on its half of the cores, the same half for the same GPU slot
+        halves = {gpu: cpus for gpu, cpus in placements}
+        assert len(halves["3"]) == len(halves["5"]) == len(cores) // 2 and not halves["3"] & halves["5"]
