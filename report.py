@@ -24,6 +24,13 @@ How the numbers are made:
   second name for a row already filled) goes to "Other datasets".
 - Learning curves: finished runs only, each method's mean over seeds at the evaluation steps all of
   its seeds share, with a 95% confidence band of 1.96 x sample std (ddof=1) / sqrt(n).
+- Aggregate statistics (Agarwal et al. 2021, with `rliable`): per benchmark (D4RL normalized score
+  / 100; robomimic success rate) and method, over all its finished (dataset, seed) runs: IQM, mean,
+  median, optimality gap, each with a 95% stratified-bootstrap CI (seeds resampled within each
+  dataset); the probability of improvement P(X > Y) of the paper's comparisons on the datasets both
+  methods ran; performance profiles; IQM learning curves. The bootstrap needs the same number of
+  seeds on every dataset of a method and at least 2: the lowest common number of seeds is used and
+  the runs left out are named; with 1 seed per dataset no CI is printed. Files: `aggregates/*.png`.
 """
 
 from __future__ import annotations
@@ -33,6 +40,7 @@ import json
 import math
 import os
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -64,6 +72,10 @@ class Args:
     """table columns (default: every algorithm with a run, in the paper's order)"""
     curves: bool = True
     """draw the learning-curve PNGs"""
+    bootstrap_reps: int = 2000
+    """stratified-bootstrap repetitions of the aggregate statistics (rliable)"""
+    bootstrap_seed: int = 0
+    """seed of the bootstrap: the same runs and seed give the same report"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -491,6 +503,227 @@ def plot_curves(runs, algos, out: Path, expected: int) -> list[Path]:
 
 
 # ---------------------------------------------------------------------------------------------
+# Aggregate statistics (rliable)
+# ---------------------------------------------------------------------------------------------
+
+BENCHMARKS = {"d4rl": ("sparsified D4RL", "D4RL normalized score / 100", 100.0),
+              "robomimic": ("robomimic (MG)", "success rate", 1.0)}
+COMPARISONS = (("fbc", "dt"), ("fbc", "fdt"), ("fdt", "dt"), ("fbc", "bc"), ("dt", "bc"), ("fbc", "cql"))
+AGGREGATES = ("IQM", "Mean", "Median", "Optimality gap")
+
+
+@dataclass
+class Scores:
+    """One method's finished runs on a benchmark, seeds x datasets, as the stratified bootstrap takes them."""
+    runs: list  # runs[k][j]: the k-th lowest seed's run on datasets[j]
+    datasets: list
+    left_out: list  # runs beyond the lowest common number of seeds
+
+    def matrix(self, metric: str, scale: float) -> np.ndarray:
+        return np.array([[float(r.summary[f"{metric}_score"]) / scale for r in row] for row in self.runs])
+
+
+def benchmark_scores(runs, algo, datasets) -> Optional[Scores]:
+    """`algo`'s finished runs on those of `datasets` it has, the same (lowest) seeds on each."""
+    by_dataset = {d: sorted((r for r in runs if r.algo == algo and r.dataset == d and r.finished), key=lambda r: r.seed)
+                  for d in datasets}
+    by_dataset = {d: rs for d, rs in by_dataset.items() if rs}
+    if not by_dataset:
+        return None
+    n = min(len(rs) for rs in by_dataset.values())
+    return Scores([[rs[k] for rs in by_dataset.values()] for k in range(n)], list(by_dataset),
+                  [f"`{d}` seed {r.seed}" for d, rs in by_dataset.items() for r in rs[n:]])
+
+
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """rliable's P(X > Y) (its `metrics.probability_of_improvement`): the Mann-Whitney U of X over Y
+    / (n_x n_y) per dataset, averaged over datasets, in one scipy call for all datasets. rliable calls
+    scipy once per dataset with the exact p-value, which it discards; that made P(X > Y) 20x slower
+    than everything else in the report. Equal to rliable's (tests/test_report_stats.py)."""
+    import scipy.stats
+
+    u = scipy.stats.mannwhitneyu(scores_x, scores_y, alternative="greater", axis=0, method="asymptotic").statistic
+    return float(np.mean(u / (len(scores_x) * len(scores_y))))
+
+
+def iqm_per_step(scores: np.ndarray) -> np.ndarray:
+    """rliable's `aggregate_iqm` (scipy's 25% trimmed mean of all runs and datasets) at each step of
+    (seeds, datasets, steps) scores, in one call instead of one per step."""
+    import scipy.stats
+
+    return scipy.stats.trim_mean(scores.reshape(-1, scores.shape[-1]), 0.25, axis=0)
+
+
+def performance_profile(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """rliable's `score_distributions` (the fraction of runs scoring above each tau), without its
+    np.vectorize loop over the taus."""
+    return np.mean(scores[..., None] > taus, axis=tuple(range(scores.ndim)))
+
+
+def estimate(point, ci=None) -> str:
+    return f"{point:.2f}" + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci is not None else "")
+
+
+def improvement_sentence(x, y, point, ci, bench_title, heading, datasets) -> str:
+    head = f"P({x.upper()} > {y.upper()}) = {estimate(point, ci)} on {bench_title} ({heading}, {datasets} datasets)"
+    if ci is None:
+        return head + ": no CI (one seed per dataset), so no conclusion."
+    if ci[0] > 0.5:
+        return head + f": the CI lies above 0.5, {x.upper()} improves over {y.upper()}."
+    if ci[1] < 0.5:
+        return head + f": the CI lies below 0.5, {y.upper()} improves over {x.upper()}."
+    return head + ": the CI includes 0.5, no evidence either way."
+
+
+def iqm_curves(scores: Scores):
+    """(steps, mean wall_s, (seeds, datasets, steps) scores) at the evaluation steps all its runs share."""
+    flat = [r for row in scores.runs for r in row]
+    if not all("step" in r.evals and "score" in r.evals for r in flat):
+        return None
+    steps = sorted(set.intersection(*[set(r.evals["step"].tolist()) for r in flat]))
+    if not steps:
+        return None
+    at = lambda r, key: [r.evals[key][list(r.evals["step"]).index(s)] for s in steps]  # noqa: E731
+    wall = np.mean([at(r, "wall_s") for r in flat], axis=0)
+    return np.array(steps), wall, np.array([[at(r, "score") for r in row] for row in scores.runs])
+
+
+def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[list[str], list[Path]]:
+    """The report's "Aggregate statistics" markdown and the PNGs it shows."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from numpy.random import RandomState
+    from rliable import library as rly
+    from rliable import metrics, plot_utils
+
+    def intervals(score_dict, func):  # a fresh seeded bootstrap per statistic: each is reproducible alone
+        if not score_dict:
+            return {}, {}
+        # rliable's stratified bootstrap draws from NumPy's global generator (its random_state reaches only
+        # the independent one), so both are seeded here, and the global state is put back afterwards
+        global_state = np.random.get_state()
+        np.random.seed(seed)
+        try:
+            with warnings.catch_warnings():  # arch deprecates the RandomState that rliable hands it; same numbers
+                warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+                return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=RandomState(seed))
+        finally:
+            np.random.set_state(global_state)
+
+    def save(fig, name):
+        path = out / "aggregates" / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        pngs.append(path)
+
+    aggregate = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x),  # noqa: E731
+                                    metrics.aggregate_median(x), metrics.aggregate_optimality_gap(x)])
+    rows_of, _, _ = assign_rows(runs)
+    md, pngs = [], []
+    for bench, (title, unit, scale) in BENCHMARKS.items():
+        datasets = [d for (table, _), d in sorted(rows_of.items(), key=lambda kv: str(kv[0])) if table == bench]
+        per_algo = {a: benchmark_scores(runs, a, datasets) for a in algos}
+        per_algo = {a: sc for a, sc in per_algo.items() if sc is not None}
+        if not per_algo:
+            continue
+        md += [f"### {title}", ""]
+        for a, sc in per_algo.items():
+            unfinished = [f"`{r.dataset}` seed {r.seed}" for r in runs if r.algo == a and r.dataset in datasets and not r.finished]
+            line = f"- {a.upper()}: {len(sc.runs) * len(sc.datasets)} runs, {len(sc.datasets)} of {len(datasets)} datasets × {len(sc.runs)} seeds"
+            if len(sc.runs) < 2:
+                line += "; no CIs: one seed per dataset (the bootstrap resamples seeds within a dataset)"
+            if sc.left_out:
+                line += f"; left out to give every dataset the same seeds: {', '.join(sc.left_out)}"
+            if unfinished:
+                line += f"; unfinished: {', '.join(unfinished)}"
+            md.append(line)
+        md.append("")
+        bootstrapped = [a for a, sc in per_algo.items() if len(sc.runs) >= 2]
+
+        for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
+            matrices = {a: sc.matrix(metric, scale) for a, sc in per_algo.items()}
+            points, cis = intervals({a: matrices[a] for a in bootstrapped}, aggregate)
+            md += [f"**{heading.capitalize()}** ({unit}; 95% CIs)", "",
+                   "| Method | " + " | ".join(AGGREGATES) + " |", "|---|" + "---|" * len(AGGREGATES)]
+            for a, m in matrices.items():
+                point = points[a] if a in points else aggregate(m)
+                md.append(f"| {a.upper()} | " + " | ".join(
+                    estimate(point[i], cis[a][:, i] if a in cis else None) for i in range(len(AGGREGATES))) + " |")
+            md.append("")
+
+            # probability of improvement, each pair on the datasets both ran
+            pairs, pair_datasets, sentences, notes = {}, {}, [], []
+            for x, y in COMPARISONS:
+                if x not in per_algo or y not in per_algo:
+                    continue
+                common = [d for d in per_algo[x].datasets if d in per_algo[y].datasets]
+                only = sorted(set(per_algo[x].datasets) ^ set(per_algo[y].datasets))
+                if only:
+                    notes.append(f"{x.upper()} vs {y.upper()} leaves out {', '.join(f'`{d}`' for d in only)} (run by one of them only)")
+                if not common:
+                    continue
+                sx, sy = benchmark_scores(runs, x, common), benchmark_scores(runs, y, common)
+                pairs[f"{x.upper()},{y.upper()}"] = (sx.matrix(metric, scale), sy.matrix(metric, scale), len(sx.runs), len(sy.runs))
+                pair_datasets[f"{x.upper()},{y.upper()}"] = len(common)
+            with_ci = {k: [v[0], v[1]] for k, v in pairs.items() if min(v[2], v[3]) >= 2}
+            poi, poi_cis = intervals(with_ci, probability_of_improvement)
+            if pairs:
+                md += ["| X vs Y | Datasets | P(X > Y) |", "|---|---|---|"]
+                for key, (mx, my, _, _) in pairs.items():
+                    point = poi[key] if key in poi else probability_of_improvement(mx, my)
+                    ci = np.ravel(poi_cis[key]) if key in poi_cis else None
+                    md.append(f"| {key.replace(',', ' vs ')} | {pair_datasets[key]} | {estimate(float(np.squeeze(point)), ci)} |")
+                    if key == "FBC,DT":
+                        sentences.append(improvement_sentence("fbc", "dt", float(np.squeeze(point)), ci, title, heading, pair_datasets[key]))
+                md.append("")
+            md += [f"- {n}" for n in notes] + ([""] if notes else [])
+            md += sentences + ([""] if sentences else [])
+
+            # plots: interval estimates, probability of improvement, performance profiles
+            if points:
+                fig, _ = plot_utils.plot_interval_estimates(
+                    {a.upper(): v for a, v in points.items()}, {a.upper(): v for a, v in cis.items()},
+                    metric_names=AGGREGATES, algorithms=[a.upper() for a in points], xlabel=unit, xlabel_y_coordinate=-0.3,
+                    colors={a.upper(): COLORS.get(a, f"C{i}") for i, a in enumerate(points)})
+                save(fig, f"{bench}_{metric}_intervals.png")
+            if poi:
+                ax = plot_utils.plot_probability_of_improvement(poi, poi_cis)
+                save(ax.figure, f"{bench}_{metric}_improvement.png")
+            if points:
+                taus = np.linspace(0.0, max(1.0, max(float(matrices[a].max()) for a in points)), 81)
+                profiles, profile_cis = intervals({a: matrices[a] for a in points},
+                                                  lambda s: performance_profile(s, taus))
+                fig, ax = plt.subplots(figsize=(5, 3.5))
+                plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=profile_cis, ax=ax,
+                                                     colors={a: COLORS.get(a, f"C{i}") for i, a in enumerate(profiles)},
+                                                     xlabel=f"{unit} (τ)", ylabel="fraction of runs > τ", labelsize=10,
+                                                     ticklabelsize=9)
+                ax.legend(ax.get_lines(), [a.upper() for a in profiles], fontsize=8)
+                save(fig, f"{bench}_{metric}_profiles.png")
+
+        # IQM learning curves over gradient steps and wall-clock, with bootstrap bands
+        curves = {a: iqm_curves(per_algo[a]) for a in bootstrapped}
+        curves = {a: c for a, c in curves.items() if c is not None}
+        if curves:
+            iqm, iqm_cis = intervals({a: c[2] / scale for a, c in curves.items()}, iqm_per_step)
+            for x_index, suffix, xlabel in ((0, "steps", "gradient steps"), (1, "wallclock", "wall-clock seconds (train + eval)")):
+                fig, ax = plt.subplots(figsize=(5, 3.5))
+                for i, (a, c) in enumerate(curves.items()):
+                    color = COLORS.get(a, f"C{i}")
+                    ax.plot(c[x_index], iqm[a], color=color, label=a.upper(), marker="o", ms=3)
+                    ax.fill_between(c[x_index], iqm_cis[a][0], iqm_cis[a][1], color=color, alpha=0.2, lw=0)
+                ax.set(title=f"{title}: IQM", xlabel=xlabel, ylabel=f"IQM {unit}")
+                ax.grid(alpha=0.3)
+                ax.legend(fontsize=8)
+                fig.tight_layout()
+                save(fig, f"{bench}_iqm_{suffix}.png")
+    return md, pngs
+
+
+# ---------------------------------------------------------------------------------------------
 # Report
 # ---------------------------------------------------------------------------------------------
 
@@ -532,6 +765,18 @@ def main(args: Args) -> str:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(csv_rows)
+
+    if runs:
+        aggregate_md, _ = aggregate_section(runs, algos, out, args.bootstrap_reps, args.bootstrap_seed)
+        if aggregate_md:
+            md += ["## Aggregate statistics", "",
+                   "Agarwal et al. (2021), computed with `rliable`: per benchmark, each method over all its finished "
+                   "(dataset, seed) runs; 95% stratified-bootstrap CIs (seeds resampled within each dataset, "
+                   f"{args.bootstrap_reps} repetitions, seed {args.bootstrap_seed}). IQM: mean of the middle 50% of runs; "
+                   "optimality gap: mean shortfall below 1 (lower is better); P(X > Y): the probability that a run of X "
+                   "scores above a run of Y on the same dataset, averaged over the datasets both ran. "
+                   "Plots in `aggregates/`.", ""] + aggregate_md
+            md += [f"![{p.stem}](aggregates/{p.name})" for p in sorted((out / "aggregates").glob("*.png"))] + [""]
 
     costs = cost_rows(runs, algos)
     if costs:

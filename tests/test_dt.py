@@ -380,8 +380,9 @@ def test_nan_loss_exits_naming_the_step(d4rl_file, tmp_path, monkeypatch):
         return action_loss(*args) * (float("nan") if len(calls) == 5 else 1.0)
 
     monkeypatch.setattr(dt, "action_loss", nan_at_step_5)
-    with pytest.raises(SystemExit, match="loss became nan at gradient step 5; no checkpoint was written yet"):
+    with pytest.raises(SystemExit, match="loss became nan at gradient step 5; the last good checkpoint is .*checkpoint.pt"):
         dt.main(tiny_args(dt, d4rl_file, tmp_path / "run"))  # 3 steps per epoch: step 5 is in epoch 2
+    assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["epoch"] == 1  # epoch 1's, before the NaN
 
 
 def test_dataset_error_is_one_line(tmp_path):

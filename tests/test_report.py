@@ -232,8 +232,8 @@ def test_report_runs_with_no_runs_and_with_forced_empty_columns(tmp_path):
 def test_cli_writes_the_results_folder(sweep, tmp_path):
     root = sweep[0]
     out = tmp_path / "cli"
-    proc = subprocess.run([sys.executable, str(ROOT / "report.py"), "--runs", str(root), "--out", str(out), "--no-curves"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run([sys.executable, str(ROOT / "report.py"), "--runs", str(root), "--out", str(out), "--no-curves",
+                           "--bootstrap-reps", "200"], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert "## Table 1" in proc.stdout
-    assert {p.name for p in out.iterdir()} == {"report.md", "tables.csv", "cost.csv"}
+    assert "## Table 1" in proc.stdout and "## Aggregate statistics" in proc.stdout
+    assert {p.name for p in out.iterdir()} == {"report.md", "tables.csv", "cost.csv", "aggregates"}

@@ -1,0 +1,152 @@
+"""report.py's aggregate statistics (rliable) on hand-made run folders with known score distributions.
+
+    hopper-medium    FBC 90 92 94 96 150   DT 10 20 30 40 50   BC = DT   FDT 60 62 64 66 68   CQL 30 (seed 0 only)
+    walker2d-medium  FBC 70 72 74 76 78    DT 20 22 24 26 28   BC = DT   (no FDT)
+    lift_mg_like     FBC 0.7 x5 (a constant)
+"""
+
+import re
+
+import numpy as np
+import pytest
+import scipy.stats
+
+import report
+from test_report import make_run
+
+SWEEP = {
+    ("fbc", "hopper-medium"): [90, 92, 94, 96, 150],
+    ("dt", "hopper-medium"): [10, 20, 30, 40, 50],
+    ("bc", "hopper-medium"): [10, 20, 30, 40, 50],
+    ("fdt", "hopper-medium"): [60, 62, 64, 66, 68],
+    ("cql", "hopper-medium"): [30],
+    ("fbc", "walker2d-medium"): [70, 72, 74, 76, 78],
+    ("dt", "walker2d-medium"): [20, 22, 24, 26, 28],
+    ("bc", "walker2d-medium"): [20, 22, 24, 26, 28],
+    ("fbc", "lift_mg_like"): [0.7] * 5,
+}
+REPS = 500
+
+
+def make_sweep(root):
+    for (algo, dataset), finals in SWEEP.items():
+        for seed, final in enumerate(finals):
+            report.PAPER_ALGOS  # noqa: B018 (the columns come from the runs)
+            make_run(root, algo, dataset, seed, float(final),
+                     dataset_arg="/data/lift_mg_like.hdf5" if dataset == "lift_mg_like" else None)
+    return root
+
+
+@pytest.fixture(scope="module")
+def text(tmp_path_factory):
+    import test_report
+
+    test_report.PARAMS.setdefault("cql", 400_000)
+    test_report.PARAMS.setdefault("fdt", 540_000)
+    test_report.STEPS_PER_S.setdefault("cql", 50.0)
+    test_report.STEPS_PER_S.setdefault("fdt", 100.0)
+    root = make_sweep(tmp_path_factory.mktemp("runs"))
+    out = tmp_path_factory.mktemp("results")
+    md = report.main(report.Args(runs=str(root), out=str(out), bootstrap_reps=REPS, curves=False))
+    return md, out, root
+
+
+def section(md, benchmark, heading):
+    """The aggregate table and the P(X > Y) table of one benchmark and metric, as {label: cells}."""
+    part = md.split("## Aggregate statistics")[1].split(f"### {benchmark}")[1].split("### ")[0]
+    block = part.split(f"**{heading}**")[1].split("**")[0]
+    rows = {}
+    for line in block.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if line.startswith("| ") and not line.startswith("| Method") and not line.startswith("| X vs Y"):
+            rows[cells[0]] = cells[1:]
+    return rows, block
+
+
+def parse(estimate):
+    """'0.71 [0.62, 0.80]' -> (0.71, (0.62, 0.80)); '0.30' -> (0.30, None)."""
+    m = re.fullmatch(r"(-?[\d.]+)(?: \[(-?[\d.]+), (-?[\d.]+)\])?", estimate)
+    assert m, estimate
+    return float(m[1]), (float(m[2]), float(m[3])) if m[2] else None
+
+
+def test_iqm_is_the_25_percent_trimmed_mean_of_the_pooled_runs(text):
+    md, _, _ = text
+    rows, _ = section(md, "sparsified D4RL", "Final evaluation")
+    pooled = np.array(SWEEP[("fbc", "hopper-medium")] + SWEEP[("fbc", "walker2d-medium")]) / 100
+    iqm, ci = parse(rows["FBC"][0])
+    assert iqm == pytest.approx(scipy.stats.trim_mean(pooled, 0.25), abs=0.005)
+    assert iqm != pytest.approx(pooled.mean(), abs=0.005)  # 150 is an outlier the IQM trims
+    assert parse(rows["FBC"][1])[0] == pytest.approx(pooled.mean(), abs=0.005)
+    assert ci[0] <= iqm <= ci[1] and ci[1] > ci[0]
+
+
+def test_probability_of_improvement_of_identical_and_disjoint_sets(text):
+    md, _, _ = text
+    rows, block = section(md, "sparsified D4RL", "Final evaluation")
+    assert rows["FBC vs DT"][0] == "2" and parse(rows["FBC vs DT"][1]) == (1.0, (1.0, 1.0))  # every FBC run > every DT run
+    assert parse(rows["DT vs BC"][1])[0] == 0.5  # identical scores
+    assert "P(FBC > DT) = 1.00 [1.00, 1.00] on sparsified D4RL (final evaluation, 2 datasets): the CI lies above 0.5" in md
+    # FDT ran hopper-medium only: FBC vs FDT uses that one, and says which it left out
+    assert rows["FBC vs FDT"][0] == "1"
+    assert "FBC vs FDT leaves out `walker2d-medium` (run by one of them only)" in block
+
+
+def test_a_constant_score_has_a_zero_width_ci(text):
+    md, _, _ = text
+    rows, _ = section(md, "robomimic (MG)", "Final evaluation")
+    assert parse(rows["FBC"][0]) == (0.7, (0.7, 0.7))
+
+
+def test_a_method_with_one_run_gets_no_ci_and_the_report_says_why(text):
+    md, _, _ = text
+    rows, _ = section(md, "sparsified D4RL", "Final evaluation")
+    assert parse(rows["CQL"][0]) == (0.30, None)
+    assert "- CQL: 1 runs, 1 of 2 datasets × 1 seeds; no CIs: one seed per dataset" in md
+    assert parse(rows["FBC vs CQL"][1])[1] is None
+
+
+def test_unequal_seeds_use_the_common_seeds_and_name_the_rest(tmp_path):
+    root = tmp_path / "runs"
+    make_run(root, "fbc", "hopper-medium", 0, 50.0)
+    make_run(root, "fbc", "hopper-medium", 1, 60.0)
+    make_run(root, "fbc", "hopper-medium", 2, 70.0)
+    make_run(root, "fbc", "walker2d-medium", 0, 50.0)
+    make_run(root, "fbc", "walker2d-medium", 1, 60.0)
+    make_run(root, "fbc", "walker2d-medium", 2, 0.0, finished=False)
+    md, _ = report.aggregate_section(report.load_runs(root)[0], ["fbc"], tmp_path / "out", REPS, 0)
+    line = next(line for line in md if line.startswith("- FBC"))
+    assert "4 runs, 2 of 2 datasets × 2 seeds" in line
+    assert "left out to give every dataset the same seeds: `hopper-medium` seed 2" in line
+    assert "unfinished: `walker2d-medium` seed 2" in line
+
+
+def test_pngs_are_written_and_the_same_seed_gives_the_same_report(text, tmp_path):
+    md, out, root = text
+    pngs = sorted((out / "aggregates").glob("*.png"))
+    names = {p.name for p in pngs}
+    for metric in ("final", "best"):
+        assert {f"d4rl_{metric}_intervals.png", f"d4rl_{metric}_improvement.png", f"d4rl_{metric}_profiles.png"} <= names
+    assert {"d4rl_iqm_steps.png", "d4rl_iqm_wallclock.png"} <= names
+    assert all(p.stat().st_size > 1000 for p in pngs)
+    again = report.main(report.Args(runs=str(root), out=str(tmp_path / "again"), bootstrap_reps=REPS, curves=False))
+    assert again.replace(str(tmp_path / "again"), "") == md.replace(str(out), "")
+    other_seed = report.main(report.Args(runs=str(root), out=str(tmp_path / "seed1"), bootstrap_reps=REPS,
+                                         bootstrap_seed=1, curves=False))
+    assert other_seed.split("## Aggregate")[1] != md.split("## Aggregate")[1]  # the seed is used
+
+
+def test_the_vectorized_statistics_equal_rliables():
+    from rliable import library as rly
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    for shape_x, shape_y in (((5, 9), (5, 9)), ((3, 2), (5, 2))):
+        x = rng.integers(0, 4, shape_x) / 4  # coarse values: ties within and across methods
+        y = rng.integers(0, 4, shape_y) / 4
+        assert report.probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
+        assert report.probability_of_improvement(x, x) == 0.5
+    curves = rng.random((5, 9, 11))
+    assert np.allclose(report.iqm_per_step(curves), [metrics.aggregate_iqm(curves[..., t]) for t in range(11)])
+    scores, taus = rng.random((5, 9)), np.linspace(0, 1, 21)
+    assert np.array_equal(report.performance_profile(scores, taus), rly.score_distributions(scores, taus))
