@@ -46,14 +46,17 @@ D4RL_SPLITS = ("medium", "medium-replay", "medium-expert")
 D4RL_ENV_VERSION = "v4"  # v4 keeps the MuJoCo model of the v3 envs the D4RL v2 data came from
 D4RL_MAX_EPISODE_STEPS = 1000
 
-# dataset name -> (task folder in the robomimic repo, robosuite env name)
-ROBOMIMIC_SETS = {"lift-mg": ("lift", "Lift"), "can-mg": ("can", "PickPlaceCan")}
+# dataset name -> (task folder in the robomimic repo, robosuite env name); -dense: the MG files with
+# robomimic's shaped per-step rewards, for --reward dense
+ROBOMIMIC_SETS = {"lift-mg": ("lift", "Lift"), "can-mg": ("can", "PickPlaceCan"),
+                  "lift-mg-dense": ("lift", "Lift"), "can-mg-dense": ("can", "PickPlaceCan")}
 ROBOMIMIC_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
 ROBOMIMIC_HORIZON = 400
 
 DATASETS = tuple(f"{env}-{split}" for env in D4RL_ENVS for split in D4RL_SPLITS) + tuple(ROBOMIMIC_SETS)
 
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+REWARD_MODES = ("sparse", "dense")  # the paper's sparse(ified) rewards, or the file's own per-step ones
 
 
 class DatasetError(Exception):
@@ -75,7 +78,7 @@ def dataset_url(name: str) -> str:
     """Canonical download URL of a registered dataset name (`-v2` suffix optional)."""
     name = canonical_name(name)
     if name in ROBOMIMIC_SETS:
-        return f"{ROBOMIMIC_URL}/{ROBOMIMIC_SETS[name][0]}/mg/low_dim_sparse_v15.hdf5"
+        return f"{ROBOMIMIC_URL}/{ROBOMIMIC_SETS[name][0]}/mg/{_robomimic_file(name)}.hdf5"
     env, split = name.split("-", 1)
     return f"{D4RL_URL}/{env}_{split.replace('-', '_')}-v2.hdf5"
 
@@ -84,8 +87,12 @@ def cache_path(name: str) -> Path:
     """Where a registered dataset lives on disk: D4RL's file name, robomimic's beside it."""
     name = canonical_name(name)
     if name in ROBOMIMIC_SETS:
-        return cache_dir() / f"robomimic_{ROBOMIMIC_SETS[name][0]}_mg_low_dim_sparse_v15.hdf5"
+        return cache_dir() / f"robomimic_{ROBOMIMIC_SETS[name][0]}_mg_{_robomimic_file(name)}.hdf5"
     return cache_dir() / dataset_url(name).rsplit("/", 1)[1]
+
+
+def _robomimic_file(name: str) -> str:
+    return "low_dim_dense_v15" if name.endswith("-dense") else "low_dim_sparse_v15"
 
 
 def canonical_name(name: str) -> str:
@@ -175,7 +182,8 @@ def fetch(name: str) -> Path:
 
 @dataclasses.dataclass
 class OfflineDataset:
-    """Transitions of whole trajectories laid back to back, with sparse rewards.
+    """Transitions of whole trajectories laid back to back, with sparse rewards (or, with
+    `reward == "dense"`, the file's own).
 
     Trajectory i covers rows `traj_starts[i] : traj_starts[i] + traj_lengths[i]`.
     """
@@ -186,12 +194,13 @@ class OfflineDataset:
     observations: np.ndarray  # (N, obs_dim) float32
     actions: np.ndarray  # (N, act_dim) float32
     next_observations: np.ndarray  # (N, obs_dim) float32
-    rewards: np.ndarray  # (N,) float64, sparse (see `sparsify`)
+    rewards: np.ndarray  # (N,) float64, sparse (see `sparsify`), or the file's per-step rewards if dense
     terminals: np.ndarray  # (N,) bool, as in the file (a timeout is not a terminal)
     traj_starts: np.ndarray  # (M,) int64
     traj_lengths: np.ndarray  # (M,) int64
     traj_returns: np.ndarray  # (M,) float64: D4RL total return; robomimic 1 if successful else 0
     env_args: dict | None = None  # robomimic: the file's env_args (robosuite.make arguments)
+    reward: str = "sparse"  # one of REWARD_MODES
 
     @property
     def obs_dim(self) -> int:
@@ -220,6 +229,18 @@ class OfflineDataset:
             traj_lengths=lengths,
             traj_returns=self.traj_returns[keep],
         )
+
+    def subsample(self, fraction: float, seed: int) -> "OfflineDataset":
+        """round(fraction x M) >= 1 whole trajectories drawn without replacement by `seed`, in file order:
+        the same ones for every algorithm at the same seed."""
+        if not 0 < fraction <= 1:
+            raise DatasetError(f"--data-fraction must be in (0, 1], got {fraction}")
+        if fraction == 1:
+            return self
+        count = max(1, round(fraction * self.num_trajectories))
+        keep = np.zeros(self.num_trajectories, dtype=bool)
+        keep[np.random.default_rng(seed).choice(self.num_trajectories, count, replace=False)] = True
+        return self.select(keep)
 
     def make_env(self, check: bool = True) -> gym.Env:
         """One evaluation env; with `check`, fail clearly if its observations do not match the data."""
@@ -341,8 +362,9 @@ def _check_finite(path: Path, **arrays: np.ndarray) -> None:
             raise DatasetError(f"{path}: {key} holds NaN or inf (first at row {bad}); the file is unusable")
 
 
-def load_d4rl(path: Path, name: str, env: str | None = None) -> OfflineDataset:
-    """Parse a D4RL-layout file: trajectories end at `terminals` OR `timeouts`; rewards sparsified."""
+def load_d4rl(path: Path, name: str, env: str | None = None, reward: str = "sparse") -> OfflineDataset:
+    """Parse a D4RL-layout file: trajectories end at `terminals` OR `timeouts`; rewards sparsified
+    (or, dense, as in the file)."""
     with h5py.File(path, "r") as f:
         env_id = _d4rl_env_id(path, env, f)
         arrays = {k: f[k][()] for k in D4RL_KEYS}
@@ -352,18 +374,20 @@ def load_d4rl(path: Path, name: str, env: str | None = None) -> OfflineDataset:
     _check_finite(path, observations=obs, actions=actions, next_observations=next_obs, rewards=arrays["rewards"])
     terminals = arrays["terminals"].astype(bool)
     starts, lengths = trajectory_bounds(terminals | arrays["timeouts"].astype(bool))
-    rewards = sparsify(arrays["rewards"], starts, lengths)
+    sparse = sparsify(arrays["rewards"], starts, lengths)
     return OfflineDataset(
-        name=name, benchmark="d4rl", env_id=env_id, observations=obs, actions=actions,
-        next_observations=next_obs, rewards=rewards, terminals=terminals, traj_starts=starts,
-        traj_lengths=lengths, traj_returns=rewards[starts + lengths - 1].copy(),
+        name=name, benchmark="d4rl", env_id=env_id, observations=obs, actions=actions, next_observations=next_obs,
+        rewards=sparse if reward == "sparse" else arrays["rewards"].astype(np.float64), terminals=terminals,
+        traj_starts=starts, traj_lengths=lengths, traj_returns=sparse[starts + lengths - 1].copy(), reward=reward,
     )
 
 
-def load_robomimic(path: Path, name: str) -> OfflineDataset:
+def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineDataset:
     """Parse a robomimic-layout file: one trajectory per demo, obs = ROBOMIMIC_OBS_KEYS concatenated.
 
-    A demo is successful if any of its rewards is > 0 (the reward may drop back to 0 after success).
+    Sparse: 1 on the last step of a successful demo; dense: the file's rewards. A demo is successful
+    if any of its rewards is robosuite's success reward, 1 (it may drop back to 0 after success;
+    the dense files' shaped rewards stay below 1 until the task is done).
     """
     with h5py.File(path, "r") as f:
         env_args = json.loads(f["data"].attrs["env_args"])
@@ -381,20 +405,26 @@ def load_robomimic(path: Path, name: str) -> OfflineDataset:
     actions = np.concatenate(parts["actions"]).astype(np.float32)
     _check_finite(path, observations=obs, actions=actions, next_observations=next_obs,
                   rewards=np.concatenate(parts["rewards"]))
-    successes = np.array([(r > 0).any() for r in parts["rewards"]])
-    rewards = sparse_success_rewards(successes, starts, lengths, len(obs))
+    successes = np.array([(r >= 1 - 1e-4).any() for r in parts["rewards"]])  # robosuite scales success to 1.0
+    rewards = (sparse_success_rewards(successes, starts, lengths, len(obs)) if reward == "sparse"
+               else np.concatenate(parts["rewards"]).astype(np.float64))
     return OfflineDataset(
         name=name, benchmark="robomimic", env_id=env_args["env_name"], observations=obs, actions=actions,
         next_observations=next_obs, rewards=rewards, terminals=np.concatenate(parts["dones"]).astype(bool),
         traj_starts=starts, traj_lengths=lengths, traj_returns=successes.astype(np.float64), env_args=env_args,
+        reward=reward,
     )
 
 
-def load_dataset(name_or_path: str, env: str | None = None) -> OfflineDataset:
-    """Sparse-reward trajectories for a registered dataset name or a local .hdf5 file.
+def load_dataset(name_or_path: str, env: str | None = None, reward: str = "sparse", data_fraction: float = 1.0,
+                 seed: int = 0) -> OfflineDataset:
+    """Trajectories for a registered dataset name or a local .hdf5 file, with sparse rewards (or the
+    file's own, `reward="dense"`), all of them or a `data_fraction` of them drawn by `seed`.
 
     `env` names the env of a local D4RL-layout file whose name does not start with its family.
     """
+    if reward not in REWARD_MODES:
+        raise DatasetError(f"--reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
     looks_like_path = name_or_path.endswith((".hdf5", ".h5")) or os.sep in name_or_path
     if looks_like_path:
         path = Path(name_or_path).expanduser()
@@ -405,9 +435,8 @@ def load_dataset(name_or_path: str, env: str | None = None) -> OfflineDataset:
         name = canonical_name(name_or_path)
         path = fetch(name)
     layout = detect_layout(path)
-    if layout == "d4rl":
-        return load_d4rl(path, name, env)
-    return load_robomimic(path, name)
+    data = load_d4rl(path, name, env, reward) if layout == "d4rl" else load_robomimic(path, name, reward)
+    return data.subsample(data_fraction, seed)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import numpy as np
 import torch
@@ -34,6 +34,10 @@ class Args:
     """registered dataset name (see README) or a path to a local .hdf5 file"""
     env: Optional[str] = None
     """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
+    reward: Literal["sparse", "dense"] = "sparse"
+    """sparse: the paper's rewards (sparsified D4RL, robomimic success); dense: the file's own per-step rewards"""
+    data_fraction: float = 1.0
+    """train on this fraction of the trajectories, whole ones drawn by --seed (the same for every algorithm)"""
     seed: int = 0
     """seed of the network init, the batches, the sampled actions and the evaluation episodes"""
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
@@ -378,10 +382,12 @@ def main(args: Args):
     device = torch.device(args.device)
 
     # Data: sparse-reward transitions (common.py) -> normalized tensors on the device
-    data = common.load_dataset(args.dataset, env=args.env)
+    data = common.load_dataset(args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction,
+                               seed=args.seed)
     args = resolve_benchmark_defaults(args, data.benchmark)
     algo = Path(__file__).stem
-    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}__s{args.seed}")
+    variant = (f"__{args.reward}" if args.reward != "sparse" else "") + (f"__frac{args.data_fraction:g}" if args.data_fraction < 1 else "")
+    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # sparse and dense never share one
     checkpoint_path = run_dir / "checkpoint.pt"
     if (run_dir / "summary.json").exists() and args.resume:
         print(f"{run_dir} is finished already (summary.json exists)")

@@ -38,6 +38,10 @@ class Args:
     """D4RL: keep the trajectories whose final return is in this top percentage"""
     env: Optional[str] = None
     """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
+    reward: Literal["sparse", "dense"] = "sparse"
+    """sparse: the paper's rewards (sparsified D4RL, robomimic success); dense: the file's own per-step rewards"""
+    data_fraction: float = 1.0
+    """train on this fraction of the trajectories, whole ones drawn by --seed (the same for every algorithm)"""
     seed: int = 0
     """seed of the network init, the batches, dropout and the evaluation episodes"""
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
@@ -68,6 +72,8 @@ class Args:
     """attention heads"""
     dropout: float = 0.1
     """dropout on the embeddings, the attention weights and each residual branch"""
+    condition_on_return: bool = True
+    """feed the returns-to-go (a DT); False: (s, a) tokens only, BC over the last K steps"""
     max_ep_len: int = 1000
     """rows of the learned timestep embedding; a timestep past the training data's longest trajectory
     (or past this) reads the row of that trajectory's last timestep"""
@@ -187,6 +193,9 @@ class Block(nn.Module):
 class DecisionTransformer(nn.Module):
     """(R̂, s, a) triplets of K timesteps -> 3K tokens -> causal GPT -> action from each state token.
 
+    Without return conditioning the tokens are (s, a) pairs, 2K of them, and nothing else changes:
+    the paper's thought experiment of a DT that is BC over the last K steps.
+
     Each token is its own linear embedding plus a learned timestep embedding (no positional
     embedding, as in the reference code), so a window's tokens mean the same wherever they sit.
     `last_timestep` is the last timestep of the longest training trajectory: later ones are read
@@ -194,11 +203,11 @@ class DecisionTransformer(nn.Module):
     """
 
     def __init__(self, obs_dim, act_dim, embed_dim, num_layers, num_heads, dropout, max_ep_len, last_timestep,
-                 obs_mean, obs_std, act_low, act_high):
+                 obs_mean, obs_std, act_low, act_high, condition_on_return=True):
         super().__init__()
         self.embed_timestep = nn.Embedding(max_ep_len, embed_dim)
         self.register_buffer("last_timestep", torch.tensor(min(last_timestep, max_ep_len - 1)))
-        self.embed_return = nn.Linear(1, embed_dim)
+        self.embed_return = nn.Linear(1, embed_dim) if condition_on_return else None
         self.embed_state = nn.Linear(obs_dim, embed_dim)
         self.embed_action = nn.Linear(act_dim, embed_dim)
         self.embed_ln = nn.LayerNorm(embed_dim)
@@ -218,18 +227,22 @@ class DecisionTransformer(nn.Module):
 
     def embed(self, returns_to_go, states, actions, timesteps):
         # (B, T, 1), (B, T, obs_dim), (B, T, act_dim), (B, T) -> (B, 3T, C): R̂_1, s_1, a_1, R̂_2, ...
+        # (or (B, 2T, C): s_1, a_1, s_2, ... without return conditioning)
         B, T = timesteps.shape
         time_emb = self.embed_timestep(timesteps.clamp(max=self.last_timestep))  # (B, T, C)
         states = (states - self.obs_mean) / self.obs_std
-        tokens = torch.stack([self.embed_return(returns_to_go), self.embed_state(states), self.embed_action(actions)], dim=2)
-        return self.drop(self.embed_ln((tokens + time_emb[:, :, None]).reshape(B, 3 * T, -1)))
+        tokens = [self.embed_state(states), self.embed_action(actions)]
+        if self.embed_return is not None:
+            tokens.insert(0, self.embed_return(returns_to_go))
+        tokens = torch.stack(tokens, dim=2)  # (B, T, tokens per step, C)
+        return self.drop(self.embed_ln((tokens + time_emb[:, :, None]).reshape(B, tokens.shape[2] * T, -1)))
 
     def forward(self, returns_to_go, states, actions, timesteps):  # -> (B, T, act_dim): an action per state token
         x = self.embed(returns_to_go, states, actions, timesteps)
         for block in self.blocks:
             x = block(x)
         B, T = timesteps.shape
-        return self.action_head(x.reshape(B, T, 3, -1)[:, :, 1])
+        return self.action_head(x.reshape(B, T, x.shape[1] // T, -1)[:, :, -2])  # the state tokens
 
     def act(self, returns_to_go, states, actions, timesteps):  # -> (B, act_dim)
         """forward(...)[:, -1], the action of the last timestep, with a quarter less compute, for
@@ -257,14 +270,14 @@ def evaluate(model, envs, data, num_episodes, seed, target_return, rtg_scale, co
     Every env keeps its own window of its last K (R̂, s, a) and its own timestep; one forward pass
     per step acts for all of them. The current step's action slot is a placeholder, which
     `model.act` leaves out. On sparsified D4RL the task pays nothing until the end, so the target
-    stays constant (the reference code's "delayed" mode); on robomimic the env's
-    sparse reward is subtracted.
+    stays constant (the reference code's "delayed" mode); on robomimic, and with --reward dense,
+    the env's reward is subtracted (the reference code's default mode).
     """
     model.eval()
     threads = torch.get_num_threads()
     if envs.workers:  # the cores step the envs; more torch threads here only compete with them (measured)
         torch.set_num_threads(1)
-    subtract_rewards = data.benchmark == "robomimic"
+    subtract_rewards = data.benchmark == "robomimic" or data.reward == "dense"
     K = context_len
     returns, scores = [], []
     for first in range(0, num_episodes, envs.num_envs):
@@ -325,9 +338,11 @@ def main(args: Args):
     device = torch.device(args.device)
 
     # Data: sparse-reward trajectories (common.py) -> tensors on the device
-    data = common.load_dataset(args.dataset, env=args.env)
+    data = common.load_dataset(args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction,
+                               seed=args.seed)
     algo = Path(__file__).stem
-    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}__s{args.seed}")
+    variant = (f"__{args.reward}" if args.reward != "sparse" else "") + (f"__frac{args.data_fraction:g}" if args.data_fraction < 1 else "")
+    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # sparse and dense never share one
     checkpoint_path = run_dir / "checkpoint.pt"
     if (run_dir / "summary.json").exists() and args.resume:
         print(f"{run_dir} is finished already (summary.json exists)")
@@ -351,7 +366,7 @@ def main(args: Args):
     act_space = envs.action_space
     model = DecisionTransformer(
         data.obs_dim, data.act_dim, args.embed_dim, args.num_layers, args.num_heads, args.dropout, args.max_ep_len,
-        int(data.traj_lengths.max()) - 1, obs_mean, obs_std, act_space.low, act_space.high,
+        int(data.traj_lengths.max()) - 1, obs_mean, obs_std, act_space.low, act_space.high, args.condition_on_return,
     ).to(device)
     # fused: the whole update in one kernel (the default runs several per parameter tensor)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay, fused=True)

@@ -35,6 +35,7 @@ def make_model(obs_dim=11, act_dim=3, seed=0, **kwargs):
     return dt.DecisionTransformer(
         obs_dim, act_dim, config["embed_dim"], config["num_layers"], config["num_heads"], config["dropout"],
         config["max_ep_len"], config["last_timestep"], np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim),
+        config.get("condition_on_return", True),
     )
 
 

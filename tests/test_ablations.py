@@ -1,0 +1,106 @@
+"""The ablation switches: dense rewards, the filter's top percent, DT without return conditioning,
+and training on a fraction of the trajectories."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+import bc
+import common
+import dt
+import fbc
+from test_bc import tiny
+from test_dt import make_model, random_inputs, read_evals, weights
+
+
+def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, robomimic_file):
+    with h5py.File(d4rl_file, "r") as f:
+        file_rewards = f["rewards"][()]
+    sparse, dense = common.load_dataset(str(d4rl_file)), common.load_dataset(str(d4rl_file), reward="dense")
+    assert dense.reward == "dense" and sparse.reward == "sparse"
+    np.testing.assert_array_equal(dense.rewards, file_rewards.astype(np.float64))
+    np.testing.assert_array_equal(sparse.rewards, common.sparsify(file_rewards, sparse.traj_starts, sparse.traj_lengths))
+    np.testing.assert_array_equal(dense.traj_returns, sparse.traj_returns)  # the filter ranks by the same returns
+    with h5py.File(robomimic_file, "r") as f:
+        demos = sorted(f["data"].keys(), key=lambda d: int(d.split("_")[1]))
+        file_rewards = np.concatenate([f["data"][d]["rewards"][()] for d in demos])
+    robo_dense = common.load_dataset(str(robomimic_file), reward="dense")
+    np.testing.assert_array_equal(robo_dense.rewards, file_rewards.astype(np.float64))
+    np.testing.assert_array_equal(robo_dense.traj_returns, common.load_dataset(str(robomimic_file)).traj_returns)
+    with pytest.raises(common.DatasetError, match="--reward must be one of sparse, dense"):
+        common.load_dataset(str(d4rl_file), reward="shaped")
+
+
+def test_dense_robomimic_sets_are_registered_beside_the_sparse_ones(tmp_path, monkeypatch):
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path))
+    assert common.dataset_url("lift-mg-dense").endswith("/lift/mg/low_dim_dense_v15.hdf5")
+    assert common.dataset_url("can-mg").endswith("/can/mg/low_dim_sparse_v15.hdf5")
+    assert common.cache_path("can-mg-dense") != common.cache_path("can-mg")
+    assert common.cache_path("can-mg-dense").parent == tmp_path
+
+
+def test_sparse_and_dense_runs_never_share_a_folder(d4rl_file, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for overrides in ({}, {"reward": "dense"}, {"data_fraction": 0.5}):
+        args = tiny(bc, d4rl_file, "unused", epochs=1, final_eval_episodes=1, eval_envs=1, **overrides)
+        args.run_dir = None  # the script's own name for the run
+        bc.main(args)
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == [
+        "bc__hopper_tiny__dense__s0", "bc__hopper_tiny__frac0.5__s0", "bc__hopper_tiny__s0"]
+    config = json.loads((tmp_path / "runs" / "bc__hopper_tiny__dense__s0" / "config.json").read_text())
+    assert config["reward"] == "dense" and config["data_fraction"] == 1.0
+
+
+def test_top_percent_100_is_bc_on_all_the_data(d4rl_file, tmp_path):
+    bc.main(tiny(bc, d4rl_file, tmp_path / "bc"))
+    summary = fbc.main(tiny(fbc, d4rl_file, tmp_path / "fbc", top_percent=100.0))
+    assert summary["num_trajectories"] == common.load_dataset(str(d4rl_file)).num_trajectories
+    assert read_evals(tmp_path / "fbc") == read_evals(tmp_path / "bc")
+    actor_bc = torch.load(tmp_path / "bc" / "checkpoint.pt", weights_only=False)["actor"]
+    actor_fbc = torch.load(tmp_path / "fbc" / "checkpoint.pt", weights_only=False)["actor"]
+    assert all(torch.equal(actor_bc[k], actor_fbc[k]) for k in actor_bc)
+
+
+def test_without_return_conditioning_the_returns_to_go_change_nothing():
+    model = make_model(condition_on_return=False).eval()
+    assert model.embed_return is None and not any("embed_return" in k for k in model.state_dict())
+    rtg, states, actions, timesteps = random_inputs()
+    out = model(rtg, states, actions, timesteps)
+    assert torch.equal(out, model(rtg * 100 - 5, states, actions, timesteps))
+    assert torch.allclose(model.act(rtg + 7, states, actions, timesteps), out[:, -1], atol=1e-6)
+    conditioned = make_model().eval()  # the DT: the same change moves its actions
+    assert not torch.allclose(conditioned(rtg, states, actions, timesteps), conditioned(rtg * 100 - 5, states, actions, timesteps))
+
+
+def test_dt_trains_and_evaluates_without_return_conditioning(d4rl_file, tmp_path):
+    from test_dt import tiny_args
+
+    dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", condition_on_return=False))
+    assert not any("embed_return" in k for k in weights(tmp_path / "run"))
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["condition_on_return"] is False
+
+
+def test_a_data_fraction_keeps_whole_trajectories_the_same_for_every_algorithm(d4rl_file, tmp_path):
+    full = common.load_dataset(str(d4rl_file))
+    half = common.load_dataset(str(d4rl_file), data_fraction=0.5, seed=3)
+    assert half.num_trajectories == round(0.5 * full.num_trajectories)
+    # each kept trajectory is one of the file's, whole: its rows equal that trajectory's rows
+    full_trajs = {tuple(full.observations[s]): (s, n) for s, n in zip(full.traj_starts, full.traj_lengths)}
+    for start, length in zip(half.traj_starts, half.traj_lengths):
+        s, n = full_trajs[tuple(half.observations[start])]
+        assert n == length
+        np.testing.assert_array_equal(half.observations[start:start + length], full.observations[s:s + n])
+        np.testing.assert_array_equal(half.rewards[start:start + length], full.rewards[s:s + n])
+    again = common.load_dataset(str(d4rl_file), data_fraction=0.5, seed=3)
+    np.testing.assert_array_equal(again.observations, half.observations)
+    other = common.load_dataset(str(d4rl_file), data_fraction=0.5, seed=4)
+    assert not np.array_equal(other.traj_returns, half.traj_returns)
+    # the same draw in two scripts at the same seed
+    bc_summary = bc.main(tiny(bc, d4rl_file, tmp_path / "bc", data_fraction=0.5, seed=3, epochs=1))
+    dt_summary = dt.main(__import__("test_dt").tiny_args(dt, d4rl_file, tmp_path / "dt", data_fraction=0.5, seed=3, epochs=1))
+    assert bc_summary["num_transitions"] == dt_summary["num_transitions"] == len(half.observations)
+    with pytest.raises(common.DatasetError, match=r"--data-fraction must be in \(0, 1\]"):
+        common.load_dataset(str(d4rl_file), data_fraction=1.5)
