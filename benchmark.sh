@@ -22,7 +22,15 @@
 #   RUNS      --runs DIR         root of the run folders               (default: runs)
 #   RESULTS   --results DIR      where report.py writes tables/curves  (default: results)
 #   PROFILE   --profile P        paper (each script's defaults = the paper config) or quick;
-#                                --quick is --profile quick
+#                                --quick is --profile quick. Ablations, at the paper's budgets, or
+#                                with -quick (dense-quick, ...) at the quick profile's:
+#                                  dense         every algorithm with the files' dense rewards
+#                                                (D4RL; robomimic: lift-mg-dense, can-mg-dense)
+#                                  filter        FBC, FDT with --top-percent 1 2 5 10 25 50 100 (D4RL)
+#                                  conditioning  DT, FDT with K = 1, 5, 20, each with and without
+#                                                return conditioning
+#                                  data-size     FBC, DT on 10, 25, 50, 100% of the trajectories
+#                                A run of a setting goes to <algo>__<dataset>__<setting>__s<seed>.
 #   PYTHON                       interpreter                           (default: python)
 #   OMP_NUM_THREADS              threads per run (default with JOBS > 1: cores / JOBS, each run pinned
 #                                to its own cores; slurm: the task's --cpus-per-task)
@@ -55,7 +63,8 @@ PAPER_ALGOS="bc cql dt fbc fdt"
 PAPER_DATASETS="halfcheetah-medium hopper-medium walker2d-medium
 halfcheetah-medium-replay hopper-medium-replay walker2d-medium-replay
 halfcheetah-medium-expert hopper-medium-expert walker2d-medium-expert lift-mg can-mg"
-REGISTERED=" $(echo $PAPER_DATASETS) "
+D4RL_DATASETS="$(echo "$PAPER_DATASETS" | tr ' ' '\n' | grep -v -- '-mg$' | tr '\n' ' ')"
+REGISTERED=" $(echo $PAPER_DATASETS) lift-mg-dense can-mg-dense "
 
 # Quick profile (CPU): BC vs FBC on two sparsified Hopper sets, 3 seeds, 10k gradient steps each
 # (1/10 of the paper's), evaluated every 2k steps on 10 episodes (20 at the end): 12 runs, 2 at once.
@@ -67,6 +76,16 @@ REGISTERED=" $(echo $PAPER_DATASETS) "
 QUICK_ALGOS="bc fbc"
 QUICK_DATASETS="hopper-medium-replay hopper-medium-expert"
 QUICK_SEEDS="0 1 2"
+
+settings() {  # profile algo -> one line per setting the profile sweeps: "<name> <script flags>" ("-": the defaults)
+    case "$1" in
+        dense)        echo "dense --reward dense" ;;
+        filter)       for p in 1 2 5 10 25 50 100; do echo "top$p --top-percent $p"; done ;;
+        conditioning) for k in 1 5 20; do echo "k$k --context-len $k"; echo "k$k-noreturn --context-len $k --condition-on-return False"; done ;;
+        data-size)    for f in 10:0.1 25:0.25 50:0.5 100:1; do echo "frac${f%%:*} --data-fraction ${f#*:}"; done ;;
+        *)            echo "-" ;;
+    esac
+}
 
 quick_flags() {  # algo dataset -> the quick profile's flags for that run
     local algo="$1" dataset="$2" budget evals
@@ -111,11 +130,20 @@ while [ $# -gt 0 ]; do
 done
 
 PROFILE="${PROFILE:-paper}"
-case "$PROFILE" in
-    paper) ALGOS="${ALGOS:-$PAPER_ALGOS}" DATASETS="${DATASETS:-$PAPER_DATASETS}" SEEDS="${SEEDS:-0 1 2 3 4}" ;;
-    quick) ALGOS="${ALGOS:-$QUICK_ALGOS}" DATASETS="${DATASETS:-$QUICK_DATASETS}" SEEDS="${SEEDS:-$QUICK_SEEDS}" JOBS="${JOBS:-2}" ;;
-    *) die "unknown profile '$PROFILE' (paper or quick)" ;;
+QUICK=0; [ "$PROFILE" = quick ] || [[ "$PROFILE" == *-quick ]] && QUICK=1
+SWEEP="${PROFILE%-quick}"  # what the profile varies (paper, quick: nothing)
+case "$SWEEP" in  # the profile's algorithms and datasets (quick variants: the quick profile's datasets)
+    paper|quick)  default_algos="$PAPER_ALGOS" default_datasets="$PAPER_DATASETS" ;;
+    dense)        default_algos="$PAPER_ALGOS" default_datasets="$D4RL_DATASETS lift-mg-dense can-mg-dense" ;;
+    filter)       default_algos="fbc fdt" default_datasets="$D4RL_DATASETS" ;;
+    conditioning) default_algos="dt fdt" default_datasets="$PAPER_DATASETS" ;;
+    data-size)    default_algos="fbc dt" default_datasets="$PAPER_DATASETS" ;;
+    *) die "unknown profile '$PROFILE' (paper, quick, dense, filter, conditioning, data-size, or one of the last four with -quick)" ;;
 esac
+[ "$PROFILE" = quick ] && default_algos="$QUICK_ALGOS"
+[ "$QUICK" = 1 ] && default_datasets="$QUICK_DATASETS"
+ALGOS="${ALGOS:-$default_algos}" DATASETS="${DATASETS:-$default_datasets}"
+if [ "$QUICK" = 1 ]; then SEEDS="${SEEDS:-$QUICK_SEEDS}" JOBS="${JOBS:-2}"; else SEEDS="${SEEDS:-0 1 2 3 4}"; fi
 LAUNCHER="${LAUNCHER:-local}"
 case "$LAUNCHER" in
     local) JOBS="${JOBS:-1}" ;;
@@ -188,18 +216,22 @@ for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has
     for d in "${DATASET_LIST[@]}"; do
         name="$(dataset_name "$d")"
         for algo in "${ALGO_LIST[@]}"; do
-            run_dir="$RUNS/${algo}__${name}__s${seed}"
-            if [ -f "$run_dir/summary.json" ]; then
-                echo "# skip $run_dir (finished: summary.json exists)"
-                skipped=$((skipped + 1))
-                continue
-            fi
-            cmd=("$PYTHON" "$HERE/algos/$algo.py" --dataset "$d" --seed "$seed" --run-dir "$run_dir")
-            [ "$PROFILE" = quick ] && read -r -a flags <<< "$(quick_flags "$algo" "$name")" && cmd+=("${flags[@]}")
-            cmd+=("${EXTRA[@]}")
-            RUN_DIRS+=("$run_dir")
-            cmd="$(printf '%q ' "${cmd[@]}")"
-            RUN_CMDS+=("${cmd% }")
+            while read -r setting setting_flags; do
+                run_dir="$RUNS/${algo}__${name}__s${seed}"
+                [ "$setting" = - ] || run_dir="$RUNS/${algo}__${name}__${setting}__s${seed}"
+                if [ -f "$run_dir/summary.json" ]; then
+                    echo "# skip $run_dir (finished: summary.json exists)"
+                    skipped=$((skipped + 1))
+                    continue
+                fi
+                cmd=("$PYTHON" "$HERE/algos/$algo.py" --dataset "$d" --seed "$seed" --run-dir "$run_dir")
+                [ "$QUICK" = 1 ] && read -r -a flags <<< "$(quick_flags "$algo" "$name")" && cmd+=("${flags[@]}")
+                [ "$setting" = - ] || { read -r -a flags <<< "$setting_flags"; cmd+=("${flags[@]}"); }
+                cmd+=("${EXTRA[@]}")
+                RUN_DIRS+=("$run_dir")
+                cmd="$(printf '%q ' "${cmd[@]}")"
+                RUN_CMDS+=("${cmd% }")
+            done <<< "$(settings "$SWEEP" "$algo")"
         done
     done
 done

@@ -92,6 +92,7 @@ class Run:
     config: dict
     summary: Optional[dict]  # None while unfinished
     evals: dict = field(default_factory=dict)  # column -> np.ndarray, from evals.csv
+    setting: tuple = ()  # an ablation's (option, value) pairs that differ from the paper's; () for the paper's runs
 
     @property
     def finished(self) -> bool:
@@ -103,6 +104,20 @@ def dataset_name(arg: str) -> str:
     if arg.endswith((".hdf5", ".h5")) or os.sep in arg:
         return Path(arg).stem
     return arg.lower().removesuffix("-v2")
+
+
+PAPER_SETTING = {"reward": "sparse", "data_fraction": 1.0, "top_percent": 10.0, "condition_on_return": True}
+
+
+def run_setting(config: dict, dataset: str) -> tuple:
+    """The options of a run's config.json that differ from the paper's (benchmark.sh's ablation
+    profiles vary them); K counts only when it is not the benchmark's default (20 D4RL, 1 robomimic)."""
+    setting = [(k, config[k]) for k, paper in PAPER_SETTING.items() if k in config and config[k] != paper]
+    k = config.get("context_len")
+    place = classify(dataset, config.get("env"))
+    if k is not None and place is not None and k != {"d4rl": 20, "robomimic": 1}[place[0]]:
+        setting.append(("context_len", k))
+    return tuple(sorted(setting))
 
 
 def read_json(path: Path) -> Optional[dict]:
@@ -143,14 +158,15 @@ def load_runs(root: Path) -> tuple[list[Run], list[str]]:
         except (KeyError, TypeError, ValueError):
             warnings.append(f"{folder}: no algo/dataset/seed in summary.json or config.json, left out")
             continue
-        run = Run(folder, algo, dataset, seed, config, summary, read_evals(folder / "evals.csv"))
-        key = (algo, dataset, seed)
+        run = Run(folder, algo, dataset, seed, config, summary, read_evals(folder / "evals.csv"),
+                  run_setting(config, dataset))
+        key = (algo, dataset, seed, run.setting)
         if key in found:
             keep, drop = (run, found[key]) if run.finished and not found[key].finished else (found[key], run)
             warnings.append(f"{drop.path}: a second run of {algo} {dataset} seed {seed} (kept {keep.path})")
             run = keep
         found[key] = run
-    return sorted(found.values(), key=lambda r: (r.algo, r.dataset, r.seed)), warnings
+    return sorted(found.values(), key=lambda r: (r.algo, r.dataset, r.seed, str(r.setting))), warnings
 
 
 # ---------------------------------------------------------------------------------------------
@@ -724,6 +740,105 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
 
 
 # ---------------------------------------------------------------------------------------------
+# Ablations (benchmark.sh's dense, filter, conditioning and data-size profiles)
+# ---------------------------------------------------------------------------------------------
+
+ABLATIONS = {  # section title -> the options it varies
+    "Dense vs sparse rewards": ("reward",),
+    "How much to filter (top percent)": ("top_percent",),
+    "Return conditioning and context length": ("condition_on_return", "context_len"),
+    "How much data (fraction of the trajectories)": ("data_fraction",),
+}
+
+
+def setting_label(algo: str, options: tuple, values: dict) -> str:
+    labels = {"reward": lambda v: str(v), "top_percent": lambda v: f"top {v:g}%", "data_fraction": lambda v: f"{100 * v:g}%",
+              "condition_on_return": lambda v: "R̂" if v else "no R̂", "context_len": lambda v: f"K={v}"}
+    return f"{algo.upper()} " + " ".join(labels[option](values[option]) for option in options)
+
+
+def ablation_section(paper_runs, ablation_runs, algos) -> list[str]:
+    """Per ablation: final score (mean ± std over finished seeds) per dataset and (method, setting),
+    the paper's setting included, and one sentence computed from those numbers."""
+    md = []
+    for title, options in ABLATIONS.items():
+        mine = [r for r in ablation_runs if {k for k, _ in r.setting} <= set(options)]
+        if not mine:
+            continue
+        ablated = {r.algo for r in mine}
+        runs = mine + [r for r in paper_runs if r.algo in ablated]
+        cells = {}  # (row label, algo, values) -> final scores
+        for r in runs:
+            values = {**PAPER_SETTING, **dict(r.setting)}
+            if "context_len" in options:
+                place = classify(r.dataset, r.config.get("env"))
+                values.setdefault("context_len", r.config.get("context_len") or {"d4rl": 20, "robomimic": 1}.get(place[0] if place else "", None))
+            place = classify(r.dataset, r.config.get("env"))
+            row = row_label(*place) if place else f"`{r.dataset}`"
+            key = (row, r.algo, tuple(values[o] for o in options))
+            cells.setdefault(key, [])
+            if r.finished:
+                cells[key].append(float(r.summary["final_score"]))
+        columns = sorted({(a, v) for _, a, v in cells}, key=lambda c: (algos.index(c[0]) if c[0] in algos else 99, str(c[1])))
+        rows = sorted({row for row, _, _ in cells})
+        mean = {k: float(np.mean(v)) for k, v in cells.items() if v}
+        md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n).", "",
+               "| Dataset | " + " | ".join(setting_label(a, options, dict(zip(options, v))) for a, v in columns) + " |",
+               "|---|" + "---|" * len(columns)]
+        for row in rows:
+            out = []
+            for a, v in columns:
+                scores = cells.get((row, a, v), [])
+                out.append(f"{np.mean(scores):.2f} ± {np.std(scores):.2f} (n={len(scores)})" if scores else "—")
+            md.append(f"| {row} | " + " | ".join(out) + " |")
+        md += ["", ablation_sentence(options, rows, columns, mean), ""]
+    return md
+
+
+def ablation_sentence(options, rows, columns, mean) -> str:
+    """What the ablation's table shows, in one sentence computed from its means."""
+    def diff(row, a, va, b, vb):
+        return mean[(row, a, va)] - mean[(row, b, vb)] if (row, a, va) in mean and (row, b, vb) in mean else None
+
+    if options == ("reward",):
+        counts = {}
+        for mode in ("dense", "sparse"):
+            signs = [d for row in rows if (d := diff(row, "dt", (mode,), "fbc", (mode,))) is not None]
+            counts[mode] = (sum(d > 0 for d in signs), len(signs))
+        if not counts["dense"][1] and not counts["sparse"][1]:
+            return "No dataset has both DT and FBC runs to compare."
+        return (f"DT − FBC (final score) is positive on {counts['dense'][0]} of {counts['dense'][1]} datasets with dense "
+                f"rewards, and on {counts['sparse'][0]} of {counts['sparse'][1]} with sparse ones.")
+    if options == ("top_percent",):
+        parts = []
+        for a in sorted({a for a, _ in columns}):
+            best = []
+            for row in rows:
+                have = {v[0]: mean[(row, a, v)] for aa, v in columns if aa == a and (row, a, v) in mean}
+                if have:
+                    best.append(f"{row} {max(have, key=have.get):g}%")
+            parts.append(f"{a.upper()}: {', '.join(best)}")
+        return "Best top percent by final score per dataset; " + "; ".join(parts) + "."
+    if options == ("condition_on_return", "context_len"):
+        parts = []
+        for a in sorted({a for a, _ in columns}):
+            for k in sorted({v[1] for aa, v in columns if aa == a}):
+                ds = [d for row in rows if (d := diff(row, a, (True, k), a, (False, k))) is not None]
+                if ds:
+                    parts.append(f"{a.upper()} K={k}: {np.mean(ds):+.2f} over {len(ds)} datasets")
+        return ("Return conditioning minus none (final score, mean over datasets): " + "; ".join(parts) + "."
+                if parts else "No dataset has runs with and without return conditioning at the same K.")
+    fractions = sorted({v[0] for _, v in columns})
+    parts = []
+    for f in fractions:
+        ds = [d for row in rows if (d := diff(row, "fbc", (f,), "dt", (f,))) is not None]
+        if ds:
+            parts.append(f"{100 * f:g}%: {np.mean(ds):+.2f} over {len(ds)} datasets")
+    return ("FBC − DT (final score, mean over datasets) by data fraction: " + "; ".join(parts) + "."
+            if parts else "No dataset has FBC and DT runs at the same data fraction.")
+
+
+# ---------------------------------------------------------------------------------------------
 # Report
 # ---------------------------------------------------------------------------------------------
 
@@ -742,7 +857,9 @@ def status_markdown(runs, warnings, notes) -> str:
 def main(args: Args) -> str:
     root, out = Path(args.runs), Path(args.out)
     runs, warnings = load_runs(root) if root.exists() else ([], [f"no folder {root}"])
-    present = {r.algo for r in runs}
+    ablation_runs = [r for r in runs if r.setting]  # the paper's tables hold the paper's setting only
+    runs = [r for r in runs if not r.setting]
+    present = {r.algo for r in runs + ablation_runs}
     algos = list(args.algos) if args.algos else [a for a in PAPER_ALGOS if a in present] + sorted(present - set(PAPER_ALGOS))
     out.mkdir(parents=True, exist_ok=True)
     finished = sum(r.finished for r in runs)
@@ -751,7 +868,9 @@ def main(args: Args) -> str:
           f"(population std) of the finished runs; `(n=k)` when a cell has k ≠ {args.expected_seeds} seeds, "
           "`+k unfinished` for runs without summary.json (not averaged in), `—` for none. Averages: mean of the "
           "per-dataset means ± mean of the per-dataset stds; `(k/N sets)` when it lacks some of its N datasets. "
-          "Bold: best mean of the row.", ""]
+          "Bold: best mean of the row."
+          + (f" {len(ablation_runs)} runs of ablation settings are not in these tables (section Ablations)."
+             if ablation_runs else ""), ""]
     csv_rows = []
     if not algos:
         md.append("No runs found.")
@@ -777,6 +896,10 @@ def main(args: Args) -> str:
                    "scores above a run of Y on the same dataset, averaged over the datasets both ran. "
                    "Plots in `aggregates/`.", ""] + aggregate_md
             md += [f"![{p.stem}](aggregates/{p.name})" for p in sorted((out / "aggregates").glob("*.png"))] + [""]
+
+    if ablation_runs:
+        md += ["## Ablations", "", "Runs of benchmark.sh's ablation profiles (by their config.json), beside the "
+               "paper-setting runs of the same methods.", ""] + ablation_section(runs, ablation_runs, algos)
 
     costs = cost_rows(runs, algos)
     if costs:

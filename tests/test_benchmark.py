@@ -198,3 +198,28 @@ def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
     if len(cores) >= 2:  # two runs at once: each on its half of the cores, the same half for the same GPU slot
         halves = {gpu: cpus for gpu, cpus in placements}
         assert len(halves["3"]) == len(halves["5"]) == len(cores) // 2 and not halves["3"] & halves["5"]
+
+
+D4RL_SETS = [d for d in PAPER_DATASETS if not d.endswith("-mg")]
+
+
+@pytest.mark.parametrize("profile, algos, datasets, settings", [
+    ("dense", PAPER_ALGOS, D4RL_SETS + ["lift-mg-dense", "can-mg-dense"], {"dense": ["--reward", "dense"]}),
+    ("filter", ["fbc", "fdt"], D4RL_SETS, {f"top{p}": ["--top-percent", str(p)] for p in (1, 2, 5, 10, 25, 50, 100)}),
+    ("conditioning", ["dt", "fdt"], PAPER_DATASETS,
+     {**{f"k{k}": ["--context-len", str(k)] for k in (1, 5, 20)},
+      **{f"k{k}-noreturn": ["--context-len", str(k), "--condition-on-return", "False"] for k in (1, 5, 20)}}),
+    ("data-size", ["fbc", "dt"], PAPER_DATASETS,
+     {"frac10": ["--data-fraction", "0.1"], "frac25": ["--data-fraction", "0.25"], "frac50": ["--data-fraction", "0.5"],
+      "frac100": ["--data-fraction", "1"]}),
+])
+def test_each_ablation_profile_lists_its_runs(tmp_path, profile, algos, datasets, settings):
+    proc = bench("--profile", profile, "--dry-run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    cmds = commands(proc.stdout)
+    expected = {(a, d, s, f"runs/{a}__{d}__{name}__s{s}", tuple(flags))
+                for a in algos for d in datasets for s in range(5) for name, flags in settings.items()}
+    assert {(*run_key(c), tuple(c[8:])) for c in cmds} == expected  # paper budgets: the setting's flags only
+    quick = commands(bench("--profile", f"{profile}-quick", "--dry-run", cwd=tmp_path).stdout)
+    assert len(quick) == len(algos) * 2 * 3 * len(settings)  # the quick profile's 2 Hopper sets, 3 seeds
+    assert all("--steps-per-epoch" in c for c in quick)

@@ -5,6 +5,7 @@
     lift_mg_like     FBC 0.7 x5 (a constant)
 """
 
+import json
 import re
 
 import numpy as np
@@ -150,3 +151,47 @@ def test_the_vectorized_statistics_equal_rliables():
     assert np.allclose(report.iqm_per_step(curves), [metrics.aggregate_iqm(curves[..., t]) for t in range(11)])
     scores, taus = rng.random((5, 9)), np.linspace(0, 1, 21)
     assert np.array_equal(report.performance_profile(scores, taus), rly.score_distributions(scores, taus))
+
+
+def make_setting_run(root, algo, dataset, seed, final, **setting):
+    """A run of an ablation profile: its config.json says the setting (the folder name does not matter)."""
+    run = make_run(root, algo, dataset, seed, float(final), folder=f"{algo}_{dataset}_{seed}_{'_'.join(map(str, setting.values()))}")
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, **setting}))
+    return run
+
+
+def test_ablation_runs_stay_out_of_the_paper_tables_and_get_their_sections(tmp_path):
+    import test_report
+
+    for algo in ("cql", "fdt"):
+        test_report.PARAMS.setdefault(algo, 540_000)
+        test_report.STEPS_PER_S.setdefault(algo, 100.0)
+    root = tmp_path / "runs"
+    for seed in (0, 1):
+        make_run(root, "fbc", "hopper-medium", seed, 60.0)  # the paper's setting
+        make_run(root, "dt", "hopper-medium", seed, 50.0)
+        make_setting_run(root, "fbc", "hopper-medium", seed, 70.0, reward="dense")
+        make_setting_run(root, "dt", "hopper-medium", seed, 80.0, reward="dense")
+        for p, score in ((1, 40.0), (50, 65.0)):
+            make_setting_run(root, "fbc", "hopper-medium", seed, score, top_percent=float(p))
+        make_setting_run(root, "dt", "hopper-medium", seed, 30.0, condition_on_return=False)
+        for f, (fbc_score, dt_score) in ((0.1, (20.0, 30.0)), (0.5, (50.0, 45.0))):
+            make_setting_run(root, "fbc", "hopper-medium", seed, fbc_score, data_fraction=f)
+            make_setting_run(root, "dt", "hopper-medium", seed, dt_score, data_fraction=f)
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False,
+                                 expected_seeds=2))
+    table1 = md.split("## Table 1: sparsified D4RL, normalized score — final evaluation")[1].split("##")[0]
+    assert "| Hopper - Medium | 50.00 ± 0.00 | **60.00 ± 0.00** |" in table1  # DT, FBC: the paper's runs only
+    assert "second run" not in md
+    ablations = md.split("## Ablations")[1]
+    assert "DT − FBC (final score) is positive on 1 of 1 datasets with dense rewards, and on 0 of 1 with sparse ones." in ablations
+    assert "Best top percent by final score per dataset; FBC: Hopper - Medium 50%." in ablations
+    assert "DT K=20: +20.00 over 1 datasets" in ablations
+    assert "FBC − DT (final score, mean over datasets) by data fraction: 10%: -10.00 over 1 datasets; 50%: +5.00" in ablations
+    assert "| Hopper - Medium |" in ablations and "FBC top 1%" in ablations
+
+
+def test_no_ablation_section_without_ablation_runs(text):
+    md, _, _ = text
+    assert "## Ablations" not in md
