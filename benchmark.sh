@@ -171,9 +171,15 @@ for algo in "${ALGO_LIST[@]}"; do
 done
 for seed in "${SEED_LIST[@]}"; do [[ "$seed" =~ ^[0-9]+$ ]] || die "seeds must be integers, got '$seed'"; done
 
-dataset_name() {  # what the scripts name a dataset: a file's stem, or the registered name
+is_minari() {  # a Minari dataset id (mujoco/hopper/medium-v0), not a file
+    [[ "$1" != *.hdf5 && "$1" != *.h5 && ! -f "$1" && " $REGISTERED " != *" ${1%-v2} "* && "$1" =~ ^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*-v[0-9]+$ ]]
+}
+
+dataset_name() {  # what the scripts name a dataset: a file's stem, the registered name, or a Minari id with _ for /
     local d="$1" base
-    if [[ "$d" == *.hdf5 || "$d" == *.h5 || "$d" == */* ]]; then
+    if is_minari "$d"; then
+        echo "${d//\//_}"
+    elif [[ "$d" == *.hdf5 || "$d" == *.h5 || "$d" == */* ]]; then
         base="$(basename "$d")"; echo "${base%.*}"
     else
         d="${d,,}"; echo "${d%-v2}"
@@ -181,7 +187,9 @@ dataset_name() {  # what the scripts name a dataset: a file's stem, or the regis
 }
 for d in "${DATASET_LIST[@]}"; do
     name="$(dataset_name "$d")"
-    if [[ "$d" == *.hdf5 || "$d" == *.h5 || "$d" == */* ]]; then
+    if is_minari "$d"; then
+        :  # the script loads it through minari (downloading it if it can)
+    elif [[ "$d" == *.hdf5 || "$d" == *.h5 || "$d" == */* ]]; then
         [ -f "$d" ] || { [ "$DRY_RUN" = 1 ] && echo "warning: no such file $d" >&2 || die "no such file $d"; }
     else
         [[ "$REGISTERED" == *" $name "* ]] || die "unknown dataset '$d': a registered name ($(echo $PAPER_DATASETS)) or an .hdf5 path"

@@ -56,6 +56,7 @@ ROBOMIMIC_HORIZON = 400
 DATASETS = tuple(f"{env}-{split}" for env in D4RL_ENVS for split in D4RL_SPLITS) + tuple(ROBOMIMIC_SETS)
 
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+MINARI_ID = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*-v[0-9]+")  # mujoco/hopper/medium-v0, my-set-v1
 REWARD_MODES = ("sparse", "dense")  # the paper's sparse(ified) rewards, or the file's own per-step ones
 
 
@@ -189,8 +190,8 @@ class OfflineDataset:
     """
 
     name: str  # registered name, or the file's stem for a local path
-    benchmark: str  # "d4rl" or "robomimic"
-    env_id: str  # gymnasium id ("Hopper-v4") or robosuite env name ("Lift")
+    benchmark: str  # "d4rl", "robomimic" or "minari"
+    env_id: str  # gymnasium id ("Hopper-v4"; minari: its eval env's) or robosuite env name ("Lift")
     observations: np.ndarray  # (N, obs_dim) float32
     actions: np.ndarray  # (N, act_dim) float32
     next_observations: np.ndarray  # (N, obs_dim) float32
@@ -199,7 +200,7 @@ class OfflineDataset:
     traj_starts: np.ndarray  # (M,) int64
     traj_lengths: np.ndarray  # (M,) int64
     traj_returns: np.ndarray  # (M,) float64: D4RL total return; robomimic 1 if successful else 0
-    env_args: dict | None = None  # robomimic: the file's env_args (robosuite.make arguments)
+    env_args: dict | None = None  # robomimic: the file's env_args (robosuite.make arguments); minari: id, ref scores
     reward: str = "sparse"  # one of REWARD_MODES
 
     @property
@@ -257,10 +258,24 @@ class OfflineDataset:
         return BatchedEnvs.in_workers(make_env, num_envs, workers, self.env_id)
 
     def score(self, episode_returns: np.ndarray, episode_successes: np.ndarray) -> np.ndarray:
-        """Per-episode score: D4RL normalized return x100 (0 = random, 100 = expert); robomimic 0/1."""
+        """Per-episode score: D4RL normalized return x100 (0 = random, 100 = expert); robomimic 0/1;
+        minari its normalized score x100 (minari.get_normalized_score's formula) or, without
+        reference scores in the dataset, the return."""
         if self.benchmark == "d4rl":
             return normalized_score(self.env_id, episode_returns)
+        if self.benchmark == "minari":
+            low, high = self.env_args["ref_min_score"], self.env_args["ref_max_score"]
+            returns = np.asarray(episode_returns, dtype=np.float64)
+            return returns if low is None or high is None else 100.0 * (returns - low) / (high - low)
         return np.asarray(episode_successes, dtype=np.float64)
+
+    @property
+    def score_name(self) -> str:
+        """What `score` measures, for summaries and reports."""
+        if self.benchmark == "minari":
+            no_refs = self.env_args["ref_min_score"] is None or self.env_args["ref_max_score"] is None
+            return "return (the dataset has no reference scores)" if no_refs else "Minari normalized score x100"
+        return "D4RL normalized score x100" if self.benchmark == "d4rl" else "success rate"
 
 
 def detect_layout(path: Path) -> str:
@@ -418,14 +433,18 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
 
 def load_dataset(name_or_path: str, env: str | None = None, reward: str = "sparse", data_fraction: float = 1.0,
                  seed: int = 0) -> OfflineDataset:
-    """Trajectories for a registered dataset name or a local .hdf5 file, with sparse rewards (or the
-    file's own, `reward="dense"`), all of them or a `data_fraction` of them drawn by `seed`.
+    """Trajectories for a registered dataset name, a local .hdf5 file or a Minari dataset id, with
+    sparse rewards (or the file's own, `reward="dense"`), all of them or a `data_fraction` of them
+    drawn by `seed`.
 
     `env` names the env of a local D4RL-layout file whose name does not start with its family.
     """
     if reward not in REWARD_MODES:
         raise DatasetError(f"--reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
-    looks_like_path = name_or_path.endswith((".hdf5", ".h5")) or os.sep in name_or_path
+    is_file = name_or_path.endswith((".hdf5", ".h5")) or Path(name_or_path).expanduser().is_file()
+    if not is_file and name_or_path.lower().removesuffix("-v2") not in DATASETS and MINARI_ID.fullmatch(name_or_path):
+        return load_minari(name_or_path, reward).subsample(data_fraction, seed)
+    looks_like_path = is_file or os.sep in name_or_path
     if looks_like_path:
         path = Path(name_or_path).expanduser()
         if not path.is_file():
@@ -439,6 +458,61 @@ def load_dataset(name_or_path: str, env: str | None = None, reward: str = "spars
     return data.subsample(data_fraction, seed)
 
 
+def minari_root() -> Path:
+    return Path(os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")).expanduser()
+
+
+def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
+    """A Minari dataset by id, from minari's local root, downloaded through minari if missing: each
+    episode's T+1 observations become T rows and their next observations, terminations its
+    terminals, and its rewards are sparsified as D4RL's (or kept, dense)."""
+    import minari
+
+    try:  # minari's remote (huggingface_hub): its retry warnings would bury the one-line error
+        from huggingface_hub.utils import logging as hub_logging
+
+        hub_level = hub_logging.get_verbosity()
+        hub_logging.set_verbosity_error()
+    except ImportError:
+        hub_logging = None
+    try:
+        ds = minari.load_dataset(dataset_id, download=True)
+    except Exception as err:  # not local, and the remote unreachable or without it
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise DatasetError(f"Minari dataset {dataset_id} is not in {minari_root()} and could not be downloaded ({reason}); "
+                           f"run `minari download {dataset_id}` on a machine with internet and copy it there") from None
+    finally:
+        if hub_logging is not None:
+            hub_logging.set_verbosity(hub_level)
+    parts = {k: [] for k in ("obs", "next_obs", "actions", "rewards", "terminals")}
+    for episode in ds.iterate_episodes():
+        obs = np.asarray(episode.observations, dtype=np.float32)
+        if obs.ndim != 2:
+            raise DatasetError(f"{dataset_id}: observations are not flat vectors (a dict or image space); not supported")
+        parts["obs"].append(obs[:-1])
+        parts["next_obs"].append(obs[1:])
+        parts["actions"].append(np.asarray(episode.actions, dtype=np.float32))
+        parts["rewards"].append(np.asarray(episode.rewards, dtype=np.float64))
+        parts["terminals"].append(np.asarray(episode.terminations, dtype=bool))
+    lengths = np.array([len(a) for a in parts["actions"]], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    arrays = {k: np.concatenate(v) for k, v in parts.items()}
+    _check_finite(Path(dataset_id), observations=arrays["obs"], actions=arrays["actions"], rewards=arrays["rewards"])
+    sparse = sparsify(arrays["rewards"], starts, lengths)
+    eval_env = ds.recover_environment(eval_env=True)  # what the scripts evaluate in; its id names the task
+    env_id = eval_env.spec.id
+    eval_env.close()
+    metadata = ds.storage.metadata
+    return OfflineDataset(
+        name=dataset_id.replace("/", "_"), benchmark="minari", env_id=env_id,
+        observations=arrays["obs"], actions=arrays["actions"], next_observations=arrays["next_obs"],
+        rewards=sparse if reward == "sparse" else arrays["rewards"], terminals=arrays["terminals"],
+        traj_starts=starts, traj_lengths=lengths, traj_returns=sparse[starts + lengths - 1].copy(), reward=reward,
+        env_args={"dataset_id": dataset_id, "ref_min_score": metadata.get("ref_min_score"),
+                  "ref_max_score": metadata.get("ref_max_score")},
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # Evaluation envs
 # ---------------------------------------------------------------------------------------------
@@ -448,6 +522,8 @@ def make_eval_env(benchmark: str, env_id: str, env_args: dict | None, observatio
     """One evaluation env of a dataset; given (some of) the data's observations, it is checked against them."""
     if benchmark == "d4rl":
         return make_d4rl_env(env_id, None if observations is None else observations.shape[1])
+    if benchmark == "minari":
+        return make_minari_env(env_args, None if observations is None else observations.shape[1])
     return make_robomimic_env(env_args, observations)
 
 
@@ -465,6 +541,17 @@ def make_d4rl_env(env_id: str, obs_dim: int | None = None) -> gym.Env:
         raise DatasetError(
             f"{env_id} observations have {env.observation_space.shape[0]} dims but the data has {obs_dim}: pass the right --env"
         )
+    return env
+
+
+def make_minari_env(env_args: dict, obs_dim: int | None = None) -> gym.Env:
+    """The Minari dataset's own evaluation env (`recover_environment(eval_env=True)`)."""
+    import minari
+
+    env = minari.load_dataset(env_args["dataset_id"]).recover_environment(eval_env=True)
+    if obs_dim is not None and env.observation_space.shape != (obs_dim,):
+        raise DatasetError(f"{env_args['dataset_id']}: its eval env's observations are {env.observation_space.shape}, "
+                           f"the data's ({obs_dim},)")
     return env
 
 

@@ -99,8 +99,19 @@ class Run:
         return self.summary is not None
 
 
+MINARI_ID = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*-v[0-9]+")  # as common.py recognizes one
+
+
+def is_minari(arg: str) -> bool:
+    """Whether a --dataset argument is a Minari dataset id (common.py's rule, less the file check)."""
+    return (not arg.endswith((".hdf5", ".h5")) and not arg.startswith(("/", ".", "~"))
+            and arg.lower().removesuffix("-v2") not in REGISTERED and MINARI_ID.fullmatch(arg) is not None)
+
+
 def dataset_name(arg: str) -> str:
-    """What the scripts call a --dataset argument: a file's stem, or the registered name."""
+    """What the scripts call a --dataset argument: a file's stem, the registered name, or a Minari id with _ for /."""
+    if is_minari(arg):
+        return arg.replace("/", "_")
     if arg.endswith((".hdf5", ".h5")) or os.sep in arg:
         return Path(arg).stem
     return arg.lower().removesuffix("-v2")
@@ -217,7 +228,8 @@ def assign_rows(runs: list[Run]) -> tuple[dict, list[str], list[str]]:
     When several names fit one row, the registered name wins, then the one with most finished runs."""
     candidates, other = {}, []
     envs = {r.dataset: r.config.get("env") for r in runs}
-    for name in sorted({r.dataset for r in runs}):
+    minari = {r.dataset for r in runs if is_minari(str(r.config.get("dataset", "")))}
+    for name in sorted({r.dataset for r in runs} - minari):
         place = classify(name, envs.get(name))
         if place is None:
             other.append(name)
@@ -361,6 +373,17 @@ def build_tables(runs, algos, metric) -> list[Table]:
         mark_best(average)
         robo_rows.append(("Average", average, True))
         tables.append(Table("robomimic", "Table 2: robomimic (MG), success rate", robo_rows, sources))
+
+    # Minari datasets: their own table, in the score each run logs
+    minari = sorted({r.dataset for r in runs if is_minari(str(r.config.get("dataset", "")))})
+    if minari:
+        rows = []
+        for dataset in minari:
+            cells = {a: dataset_cell(runs, a, dataset, metric) for a in algos}
+            mark_best(cells)
+            rows.append((f"`{dataset}`", cells, False))
+        kinds = sorted({str(r.summary.get("score", "?")) for r in runs if r.finished and r.dataset in minari})
+        tables.append(Table("minari", f"Minari datasets ({'; '.join(kinds)})", rows, []))
 
     # Datasets that fit no row of the paper's tables
     if other:

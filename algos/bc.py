@@ -273,7 +273,7 @@ def main(args: Args):
     envs.close()
 
     summary = {
-        "algo": algo, "dataset": data.name, "seed": args.seed,
+        "algo": algo, "dataset": data.name, "seed": args.seed, "score": data.score_name,
         "best_score": max(r["score"] for r in evals), "final_score": evals[-1]["score"],
         "final_return_mean": evals[-1]["return_mean"], "params": params,
         "train_seconds": clock["train_s"], "eval_seconds": clock["eval_s"],

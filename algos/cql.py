@@ -105,9 +105,9 @@ class Args:
 
 
 def resolve_benchmark_defaults(args: Args, benchmark: str) -> Args:
-    """Args with every `None` default filled in for "d4rl" or "robomimic": the paper's table, read as
+    """Args with every `None` default filled in for "d4rl" (and minari) or "robomimic": the paper's table, read as
     CORL's CQL defaults on D4RL and robomimic's CQL defaults on robomimic."""
-    d4rl = benchmark == "d4rl"
+    d4rl = benchmark != "robomimic"  # D4RL, or a Minari dataset of the same locomotion tasks
     defaults = dict(
         qf_lr=3e-4 if d4rl else 1e-3,
         actor_hidden_dims=(256, 256, 256) if d4rl else (300, 400),
@@ -492,7 +492,7 @@ def main(args: Args):
     envs.close()
 
     summary = {
-        "algo": algo, "dataset": data.name, "seed": args.seed,
+        "algo": algo, "dataset": data.name, "seed": args.seed, "score": data.score_name,
         "best_score": max(r["score"] for r in evals), "final_score": evals[-1]["score"],
         "final_return_mean": evals[-1]["return_mean"], "params": params, "actor_params": actor_params,
         "train_seconds": clock["train_s"], "eval_seconds": clock["eval_s"],

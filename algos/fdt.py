@@ -349,10 +349,12 @@ def main(args: Args):
         return json.loads((run_dir / "summary.json").read_text())
     if checkpoint_path.exists() and not args.resume:
         sys.exit(f"error: {run_dir} holds a run already: pass --resume to continue it, or delete the folder")
-    d4rl = data.benchmark == "d4rl"
+    d4rl = data.benchmark != "robomimic"  # D4RL, or a Minari dataset of the same locomotion tasks
     K = args.context_len or (20 if d4rl else 1)
     rtg_scale = args.rtg_scale or (1000.0 if d4rl else 1.0)
     family = data.env_id.split("-")[0]
+    if d4rl and not args.target_return and family not in D4RL_TARGET_RETURNS:
+        raise common.DatasetError(f"no default target return for {data.env_id}: pass --target-return")
     targets = list(args.target_return or [D4RL_TARGET_RETURNS[family] if d4rl else ROBOMIMIC_TARGET_RETURN])
     normalize = args.normalize_states if args.normalize_states is not None else d4rl
     obs_mean = data.observations.mean(0) if normalize else np.zeros(data.obs_dim)
@@ -474,7 +476,7 @@ def main(args: Args):
     envs.close()
 
     summary = {
-        "algo": algo, "dataset": data.name, "seed": args.seed,
+        "algo": algo, "dataset": data.name, "seed": args.seed, "score": data.score_name,
         "best_score": max(r["score"] for r in evals), "final_score": evals[-1]["score"],
         "final_return_mean": evals[-1]["return_mean"], "params": params,
         "train_seconds": clock["train_s"], "eval_seconds": clock["eval_s"],
