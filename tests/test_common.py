@@ -78,7 +78,7 @@ D4RL_FILES = {
 
 def test_registry_lists_the_papers_datasets():
     assert len(D4RL_FILES) == 9
-    assert set(common.DATASETS) == set(D4RL_FILES) | {"lift-mg", "can-mg"}
+    assert set(common.DATASETS) == set(D4RL_FILES) | {"lift-mg", "can-mg", "lift-mg-dense", "can-mg-dense"}
 
 
 @pytest.mark.parametrize("suffix", ["", "-v2"])

@@ -243,9 +243,9 @@ class RecordInputs(torch.nn.Module):
         return torch.zeros(len(timesteps), 1)
 
 
-@pytest.mark.parametrize("benchmark", ["d4rl", "robomimic"])
-def test_evaluation_windows_and_target_return(benchmark):
-    data = SimpleNamespace(benchmark=benchmark, obs_dim=1, act_dim=1, score=lambda r, s: np.asarray(r))
+@pytest.mark.parametrize("benchmark, reward", [("d4rl", "sparse"), ("robomimic", "sparse"), ("d4rl", "dense")])
+def test_evaluation_windows_and_target_return(benchmark, reward):
+    data = SimpleNamespace(benchmark=benchmark, reward=reward, obs_dim=1, act_dim=1, score=lambda r, s: np.asarray(r))
     envs = common.BatchedEnvs([ScriptedEnv(4), ScriptedEnv(5)])
     model = RecordInputs()
     returns, _ = dt.evaluate(model, envs, data, 2, 0, target_return=3.0, rtg_scale=2.0, context_len=3, device=torch.device("cpu"))
@@ -255,8 +255,8 @@ def test_evaluation_windows_and_target_return(benchmark):
     rtg, states, timesteps = model.seen[3]
     np.testing.assert_array_equal(timesteps[0], [1, 2, 3])
     np.testing.assert_array_equal(states[0], [1, 2, 3])
-    # D4RL ("delayed"): the target stays; robomimic: the env's reward (1 at step 2) is subtracted
-    expected = [1.5, 1.5, 1.5] if benchmark == "d4rl" else [1.5, 1.0, 1.0]
+    # sparsified D4RL ("delayed"): the target stays; robomimic and dense rewards: the env's reward (1 at step 2) is subtracted
+    expected = [1.5, 1.5, 1.5] if (benchmark, reward) == ("d4rl", "sparse") else [1.5, 1.0, 1.0]
     np.testing.assert_allclose(rtg[0], expected)
 
 
