@@ -13,17 +13,22 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import gc
 import http.client
 import json
 import os
 import re
 import signal
 import socket
+import sys
 import urllib.error
 import urllib.request
 import warnings
 from pathlib import Path
 from typing import Callable
+
+if not os.environ.get("DISPLAY"):  # --capture-video on a headless machine: MuJoCo's EGL backend (read at import)
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 import h5py
@@ -52,6 +57,7 @@ ROBOMIMIC_SETS = {"lift-mg": ("lift", "Lift"), "can-mg": ("can", "PickPlaceCan")
                   "lift-mg-dense": ("lift", "Lift"), "can-mg-dense": ("can", "PickPlaceCan")}
 ROBOMIMIC_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
 ROBOMIMIC_HORIZON = 400
+ROBOSUITE_CONTROL_FREQ = 20  # robosuite's default actions per second
 
 DATASETS = tuple(f"{env}-{split}" for env in D4RL_ENVS for split in D4RL_SPLITS) + tuple(ROBOMIMIC_SETS)
 
@@ -247,12 +253,13 @@ class OfflineDataset:
         """One evaluation env; with `check`, fail clearly if its observations do not match the data."""
         return make_eval_env(self.benchmark, self.env_id, self.env_args, self.observations if check else None)
 
-    def make_envs(self, num_envs: int, workers: int | None = None) -> "BatchedEnvs":
+    def make_envs(self, num_envs: int, workers: int | None = None, capture_video: bool = False) -> "BatchedEnvs":
         """`num_envs` evaluation envs that step together (the first one checked against the data), in
-        `workers` processes (0: in this one; None: `default_eval_workers` of the benchmark)."""
+        `workers` processes (0: in this one; None: `default_eval_workers` of the benchmark). With
+        `capture_video` the first env renders and keeps its episodes' frames (`BatchedEnvs.save_video`)."""
         workers = min(num_envs, default_eval_workers(self.benchmark) if workers is None else workers)
         rows = self.observations[:: max(1, len(self.observations) // 500)]  # what the check reads, not the whole data
-        make_env = functools.partial(_make_batch_env, self.benchmark, self.env_id, self.env_args, rows)
+        make_env = functools.partial(_make_batch_env, self.benchmark, self.env_id, self.env_args, rows, capture_video)
         if workers <= 0:
             return BatchedEnvs([make_env(i) for i in range(num_envs)])
         return BatchedEnvs.in_workers(make_env, num_envs, workers, self.env_id)
@@ -518,25 +525,81 @@ def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
 # ---------------------------------------------------------------------------------------------
 
 
-def make_eval_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray | None = None) -> gym.Env:
-    """One evaluation env of a dataset; given (some of) the data's observations, it is checked against them."""
+def make_eval_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray | None = None,
+                  render: bool = False) -> gym.Env:
+    """One evaluation env of a dataset; given (some of) the data's observations, it is checked against
+    them; with `render`, `env.render()` returns a VIDEO_SIZE x VIDEO_SIZE RGB frame."""
+    obs_dim = None if observations is None else observations.shape[1]
     if benchmark == "d4rl":
-        return make_d4rl_env(env_id, None if observations is None else observations.shape[1])
+        return make_d4rl_env(env_id, obs_dim, render)
     if benchmark == "minari":
-        return make_minari_env(env_args, None if observations is None else observations.shape[1])
-    return make_robomimic_env(env_args, observations)
+        return make_minari_env(env_args, obs_dim, render)
+    return make_robomimic_env(env_args, observations, render)
 
 
-def _make_batch_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray, index: int) -> gym.Env:
-    """Env `index` of an evaluation batch: the first is checked against `observations`."""
-    return make_eval_env(benchmark, env_id, env_args, observations if index == 0 else None)
+def _make_batch_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray,
+                    capture_video: bool, index: int) -> gym.Env:
+    """Env `index` of an evaluation batch: the first is checked against `observations`, and records
+    its episodes if `capture_video` (after one test frame, so a missing renderer fails before training)."""
+    if index > 0 or not capture_video:
+        return make_eval_env(benchmark, env_id, env_args, observations if index == 0 else None)
+    failure, unraisable_hook = None, sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None  # a half-made GL viewer's __del__ would print a traceback
+    try:
+        try:
+            env = make_eval_env(benchmark, env_id, env_args, observations, render=True)
+            env.reset(seed=0)
+            env.render()
+        except DatasetError:
+            raise
+        except Exception as err:  # MuJoCo's GL backend fails at import, at context creation or at the first frame
+            failure, env = f"{type(err).__name__}: {err}", None
+        gc.collect()  # the failed viewer goes now, quietly
+    finally:
+        sys.unraisablehook = unraisable_hook
+    if failure:
+        raise DatasetError(f"--capture-video: {env_id} cannot render offscreen ({failure}); on a headless machine "
+                           "use MUJOCO_GL=egl with EGL installed (Debian: apt-get install libegl1 libgl1)")
+    return EpisodeRecorder(env)
 
 
-def make_d4rl_env(env_id: str, obs_dim: int | None = None) -> gym.Env:
+VIDEO_SIZE = 256  # pixels a side: software EGL takes ~0.1 s for a 480-pixel MuJoCo frame here
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Keeps the frames (the reset frame, then one per step) of the first episode that starts after
+    the last `take_frames`, so each evaluation records its first episode; the others play unrecorded."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.frames, self.armed, self.recording = [], True, False
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.recording, self.armed = self.armed, False
+        if self.recording:
+            self.frames = [self.env.render()]
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.recording:
+            self.frames.append(self.env.render())
+            self.recording = not (terminated or truncated)
+        return obs, reward, terminated, truncated, info
+
+    def take_frames(self) -> tuple[list, int]:
+        """(frames, frames per second) of the recorded episode; the next reset records again."""
+        frames, self.frames, self.armed = self.frames, [], True
+        return frames, int(self.env.metadata.get("render_fps") or ROBOSUITE_CONTROL_FREQ)
+
+
+def make_d4rl_env(env_id: str, obs_dim: int | None = None, render: bool = False) -> gym.Env:
     """gymnasium MuJoCo env (dense reward) with D4RL's 1000-step limit."""
+    frames = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
     with warnings.catch_warnings():  # v4 is chosen on purpose (see D4RL_ENV_VERSION)
         warnings.simplefilter("ignore", DeprecationWarning)
-        env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS)
+        env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS, **frames)
     if obs_dim is not None and env.observation_space.shape[0] != obs_dim:
         raise DatasetError(
             f"{env_id} observations have {env.observation_space.shape[0]} dims but the data has {obs_dim}: pass the right --env"
@@ -544,11 +607,12 @@ def make_d4rl_env(env_id: str, obs_dim: int | None = None) -> gym.Env:
     return env
 
 
-def make_minari_env(env_args: dict, obs_dim: int | None = None) -> gym.Env:
+def make_minari_env(env_args: dict, obs_dim: int | None = None, render: bool = False) -> gym.Env:
     """The Minari dataset's own evaluation env (`recover_environment(eval_env=True)`)."""
     import minari
 
-    env = minari.load_dataset(env_args["dataset_id"]).recover_environment(eval_env=True)
+    frames = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
+    env = minari.load_dataset(env_args["dataset_id"]).recover_environment(eval_env=True, **frames)
     if obs_dim is not None and env.observation_space.shape != (obs_dim,):
         raise DatasetError(f"{env_args['dataset_id']}: its eval env's observations are {env.observation_space.shape}, "
                            f"the data's ({obs_dim},)")
@@ -562,7 +626,9 @@ class RobosuiteEnv(gym.Env):
     `truncated` at `horizon` steps, and `info["success"]`.
     """
 
-    def __init__(self, env_args: dict, horizon: int = ROBOMIMIC_HORIZON):
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, env_args: dict, horizon: int = ROBOMIMIC_HORIZON, render: bool = False):
         try:
             import robosuite
             from robosuite.controllers.composite.composite_controller_factory import (
@@ -579,13 +645,14 @@ class RobosuiteEnv(gym.Env):
         # hard_reset stays on (robosuite's default): reloading the model at each reset is slower,
         # but a soft reset leaks state between episodes, and same seed must mean same episode
         kwargs.update(
-            has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False,
+            has_renderer=False, has_offscreen_renderer=render, use_camera_obs=False,
             use_object_obs=True, ignore_done=True, reward_shaping=False, horizon=horizon,
         )
         for key in ("camera_names", "camera_heights", "camera_widths", "camera_depths", "render_gpu_device_id"):
             kwargs.pop(key, None)
         self.env = robosuite.make(env_args["env_name"], **kwargs)
         self.horizon = horizon
+        self.metadata = {"render_modes": ["rgb_array"], "render_fps": kwargs.get("control_freq", ROBOSUITE_CONTROL_FREQ)}
         low, high = self.env.action_spec
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32))
         obs_dim = len(self._flatten(self.env.reset()))
@@ -612,6 +679,10 @@ class RobosuiteEnv(gym.Env):
         self.t = 0
         return self._flatten(self.env.reset()), {"success": False}
 
+    def render(self):
+        """The front camera (robomimic's `agentview`), VIDEO_SIZE pixels a side."""
+        return self.env.sim.render(camera_name="agentview", width=VIDEO_SIZE, height=VIDEO_SIZE)[::-1].copy()
+
     def step(self, action):
         obs, _, _, _ = self.env.step(np.asarray(action, dtype=np.float64))
         self.t += 1
@@ -637,9 +708,9 @@ def _relative_position_layout(eef_pos: np.ndarray, obj: np.ndarray, tol: float =
     return found
 
 
-def make_robomimic_env(env_args: dict, observations: np.ndarray | None = None) -> RobosuiteEnv:
+def make_robomimic_env(env_args: dict, observations: np.ndarray | None = None, render: bool = False) -> RobosuiteEnv:
     """robosuite env from a robomimic file's env_args; with the data's observations, check it matches."""
-    env = RobosuiteEnv(env_args)
+    env = RobosuiteEnv(env_args, render=render)
     if observations is None:
         return env
     if env.observation_space.shape[0] != observations.shape[1]:
@@ -680,12 +751,17 @@ def _step_envs(envs: list, which: list, actions: np.ndarray) -> list:
     return out
 
 
+def _take_frames(envs: list) -> tuple[list, int]:
+    """The recorded episode of env 0 of the batch (the only one that records), or none here."""
+    return envs[0].take_frames() if isinstance(envs[0], EpisodeRecorder) else ([], 0)
+
+
 def _close_envs(envs: list) -> None:
     for env in envs:
         env.close()
 
 
-_ENV_CALLS = {"reset": _reset_envs, "step": _step_envs, "close": _close_envs}
+_ENV_CALLS = {"reset": _reset_envs, "step": _step_envs, "frames": _take_frames, "close": _close_envs}
 
 
 def _env_worker(conn, make_env: Callable[[int], gym.Env], indices: list) -> None:
@@ -796,6 +872,22 @@ class BatchedEnvs:
                 self.successes[i] |= success
         self.returns += rewards
         return self.obs, rewards, self.done.copy()
+
+    def save_video(self, path: Path) -> Path | None:
+        """Write env 0's episode recorded since the last call to `path` (.mp4, atomically); None if none."""
+        import imageio
+
+        frames, fps = self._call("frames", [()] * max(1, len(self.workers)))[0]
+        if not frames:
+            return None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+        try:
+            imageio.mimwrite(tmp, frames, fps=fps, macro_block_size=1)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return path
 
     def close(self, wait: bool = True) -> None:
         if not self.workers:

@@ -70,6 +70,8 @@ class Args:
     """envs stepping together during evaluation; more episodes run in further rounds"""
     eval_workers: Optional[int] = None
     """processes stepping the evaluation envs, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
+    capture_video: bool = False
+    """record each evaluation's first episode to run_dir/videos/<step>.mp4 (and to wandb with --track)"""
     run_dir: Optional[str] = None
     """output folder (default: runs/<algo>__<dataset>__s<seed>)"""
     resume: bool = False
@@ -178,7 +180,8 @@ def main(args: Args):
     observations = torch.as_tensor(data.observations, device=device)
     actions = torch.as_tensor(data.actions, device=device)
 
-    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers)
+    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers,
+                          args.capture_video)
     act_space = envs.action_space
     actor = Actor(
         data.obs_dim, data.act_dim, args.hidden_dim, args.num_layers, obs_mean, obs_std, act_space.low, act_space.high
@@ -218,11 +221,14 @@ def main(args: Args):
     def log_eval(epoch, num_episodes):
         t0 = time.perf_counter()
         returns, scores = evaluate(actor, envs, data, num_episodes, seed=10_000 * args.seed, device=device)
+        video = envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
         clock["eval_s"] += time.perf_counter() - t0
         row = {"epoch": epoch, "step": epoch * args.steps_per_epoch, "wall_s": round(wall_s(), 3),
                "return_mean": returns.mean(), "return_std": returns.std(), "score": scores.mean()}
         evals.append(row)
         if args.track:
+            if video:
+                wandb.log({"media/video": wandb.Video(str(video), format="mp4")}, step=row["step"])
             wandb.log({"charts/score": row["score"], "charts/return_mean": row["return_mean"]}, step=row["step"])
         return row
 

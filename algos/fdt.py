@@ -95,6 +95,8 @@ class Args:
     """envs stepping together during evaluation; more episodes run in further rounds"""
     eval_workers: Optional[int] = None
     """processes stepping the evaluation envs, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
+    capture_video: bool = False
+    """record each evaluation's first episode to run_dir/videos/<step>.mp4 (and to wandb with --track)"""
     run_dir: Optional[str] = None
     """output folder (default: runs/<algo>__<dataset>__s<seed>)"""
     resume: bool = False
@@ -364,7 +366,8 @@ def main(args: Args):
     print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")
     rtg, observations, actions, timesteps, traj_end = trajectory_tensors(data, rtg_scale, device)
 
-    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers)
+    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers,
+                          args.capture_video)
     act_space = envs.action_space
     model = DecisionTransformer(
         data.obs_dim, data.act_dim, args.embed_dim, args.num_layers, args.num_heads, args.dropout, args.max_ep_len,
@@ -414,6 +417,7 @@ def main(args: Args):
         t0 = time.perf_counter()
         results = [evaluate(model, envs, data, num_episodes, 10_000 * args.seed, target, rtg_scale, K, device, args.precision)
                    for target in targets]
+        video = envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
         clock["eval_s"] += time.perf_counter() - t0
         (returns, scores) = results[0]
         row = {"epoch": epoch, "step": epoch * args.steps_per_epoch, "wall_s": round(wall_s(), 3),
@@ -423,6 +427,8 @@ def main(args: Args):
                 row[f"return_mean@{target:g}"], row[f"score@{target:g}"] = returns.mean(), scores.mean()
         evals.append(row)
         if args.track:
+            if video:
+                wandb.log({"media/video": wandb.Video(str(video), format="mp4")}, step=row["step"])
             wandb.log({"charts/score": row["score"], "charts/return_mean": row["return_mean"],
                        **{f"charts/{key}": row[key] for key in per_target}}, step=row["step"])
         return row
