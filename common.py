@@ -596,7 +596,8 @@ class EpisodeRecorder(gym.Wrapper):
 
 def make_d4rl_env(env_id: str, obs_dim: int | None = None, render: bool = False) -> gym.Env:
     """gymnasium MuJoCo env (dense reward) with D4RL's 1000-step limit."""
-    frames = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
+    # "track": the camera of these MuJoCo models that follows the body (the default one stays put)
+    frames = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE, camera_name="track") if render else {}
     with warnings.catch_warnings():  # v4 is chosen on purpose (see D4RL_ENV_VERSION)
         warnings.simplefilter("ignore", DeprecationWarning)
         env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS, **frames)
