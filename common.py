@@ -112,12 +112,14 @@ def canonical_name(name: str) -> str:
     return base
 
 
-def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float = 30.0) -> Path:
+def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float = 30.0,
+             validate: Callable[[Path], object] | None = None) -> Path:
     """Fetch `url` to `path` through `<path>.part`, resuming a previous partial transfer.
 
-    The final name only ever holds a complete file: it appears by an atomic rename once every
-    byte the server announced has arrived. An interrupted transfer leaves `<path>.part` for the
-    next call to resume with an HTTP Range request (or restart if the server ignores Range).
+    The final name only ever holds a complete, valid file: it appears by an atomic rename once every
+    byte the server announced has arrived and `validate(<path>.part)` (if given) has passed; a file
+    that fails it is deleted. An interrupted transfer leaves `<path>.part` for the next call to
+    resume with an HTTP Range request (or restart if the server ignores Range).
     """
     from tqdm import tqdm
 
@@ -130,8 +132,7 @@ def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float 
         response = urllib.request.urlopen(request, timeout=timeout_s)
     except urllib.error.HTTPError as err:
         if err.code == 416 and have:  # the partial file is already complete
-            os.replace(part, path)
-            return path
+            return _validate_and_rename(part, path, validate)
         raise DatasetError(f"server answered {err.code} {err.reason} for {url}: {place_hint}") from None
     except (urllib.error.URLError, OSError) as err:
         reason = getattr(err, "reason", err)
@@ -165,6 +166,18 @@ def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float 
         raise DatasetError(
             f"download of {url} stopped at {got} of {total} bytes; run again to resume from {part}"
         )
+    return _validate_and_rename(part, path, validate)
+
+
+def _validate_and_rename(part: Path, path: Path, validate: Callable[[Path], object] | None) -> Path:
+    """`part` to its final name `path`, after `validate(part)` passed (so a kill in between leaves no
+    unvalidated file where later runs would trust it); an invalid file is deleted."""
+    if validate is not None:
+        try:
+            validate(part)
+        except DatasetError as err:
+            part.unlink()
+            raise DatasetError(f"downloaded file was not valid and has been deleted ({err})") from None
     os.replace(part, path)
     return path
 
@@ -173,12 +186,7 @@ def fetch(name: str) -> Path:
     """Path of a registered dataset, downloaded into the cache (and validated) if missing."""
     path = cache_path(name)
     if not path.exists():
-        download(dataset_url(name), path)
-        try:
-            detect_layout(path)
-        except DatasetError as err:
-            path.unlink()
-            raise DatasetError(f"downloaded file was not valid and has been deleted ({err})") from None
+        download(dataset_url(name), path, validate=detect_layout)
     return path
 
 

@@ -958,3 +958,19 @@ def test_shared_dataset_loads_and_its_env_steps(stem):
         assert np.isfinite(obs).all() and np.isfinite(rewards).all()
     finally:
         envs.close()
+
+
+def test_a_download_is_validated_before_it_gets_its_final_name(http_server, monkeypatch):
+    """Stopped right after the transfer (here: inside validation), a complete but invalid file is
+    nowhere a later run would trust it: the final name does not exist."""
+    _serve_d4rl(http_server, monkeypatch, b"<html><body>Access denied</body></html>\n" * 50, "hopper_medium-v2.hdf5")
+    path = common.cache_path("hopper-medium")
+
+    def killed_while_validating(file):
+        assert file.name.endswith(".part") and not path.exists()  # validation reads the .part file
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(common, "detect_layout", killed_while_validating)
+    with pytest.raises(KeyboardInterrupt):
+        common.load_dataset("hopper-medium")
+    assert not path.exists()
