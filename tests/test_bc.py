@@ -214,3 +214,20 @@ def test_every_script_flushes_subnormal_floats(name, d4rl_file, tmp_path):
         fields.update(actor_hidden_dims=(16,), critic_hidden_dims=(16,))
     module.main(module.Args(**fields))
     assert (subnormal * 1.0).item() == 0.0
+
+
+def test_fbc_is_bc_plus_the_filter():
+    """`diff algos/bc.py algos/fbc.py` shows only the module docstring and the filter (fdt.py has the same rule)."""
+    bc_src, fbc_src = ((ROOT / "algos" / f).read_text() for f in ("bc.py", "fbc.py"))
+    start = fbc_src.index("def keep_best_trajectories")
+    pieces = [
+        fbc_src[start : fbc_src.index("\n\n\n", start) + 3],
+        '    top_percent: float = 10.0\n    """D4RL: keep the trajectories whose final return is in this top percentage"""\n',
+        "    data = data.select(keep_best_trajectories(data, args.top_percent))\n"
+        '    print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")\n',
+    ]
+    body = fbc_src.split('"""', 2)[2]
+    for piece in pieces:
+        assert body.count(piece) == 1
+        body = body.replace(piece, "")
+    assert body == bc_src.split('"""', 2)[2]
