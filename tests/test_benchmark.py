@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -178,12 +179,16 @@ def test_a_failed_run_is_reported_with_its_log_and_does_not_stop_the_others(tmp_
 
 
 def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
-    # the interpreter named in PYTHON records where each run was placed, then is the real one
+    # the interpreter named in PYTHON records where each run was placed and when it ran, around the real one
     wrapper = tmp_path / "python"
     wrapper.write_text("#!/usr/bin/env bash\n"
+                       'log="$(dirname "$0")/placements.txt"\n'
                        f'echo "$CUDA_VISIBLE_DEVICES $({sys.executable} -c "import os; print(*sorted(os.sched_getaffinity(0)))")"'
-                       ' >> "$(dirname "$0")/placements.txt"\n'
-                       f'exec {sys.executable} "$@"\n')
+                       ' >> "$log"\n'
+                       'echo "start $(date +%s.%N) $OMP_NUM_THREADS" >> "$log"\n'
+                       f'{sys.executable} "$@"; rc=$?\n'
+                       'echo "end $(date +%s.%N)" >> "$log"\n'
+                       'exit $rc\n')
     wrapper.chmod(0o755)
     env = {"ALGOS": "bc fbc", "DATASETS": str(d4rl_file), "SEEDS": "0 1", "JOBS": "2", "GPUS": "3 5",
            "RUNS": str(tmp_path / "runs")}
@@ -191,10 +196,17 @@ def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     starts = [line for line in proc.stdout.splitlines() if "] start " in line]
     assert len(starts) == 4 and starts[0].endswith("(GPU 3)") and starts[1].endswith("(GPU 5)")
-    placements = [line.split(" ", 1) for line in (tmp_path / "placements.txt").read_text().splitlines()]
+    lines = (tmp_path / "placements.txt").read_text().splitlines()
+    events = sorted((float(line.split()[1]), +1 if line.startswith("start") else -1) for line in lines
+                    if line.startswith(("start ", "end ")))
+    running = np.cumsum([step for _, step in events])
+    assert running.max() == 2  # JOBS=2 runs at once, never more
+    cores = sorted(os.sched_getaffinity(0))
+    threads = {line.split()[2] for line in lines if line.startswith("start ") and len(line.split()) > 2}
+    assert threads == {str(max(1, len(cores) // 2))}  # cores / JOBS threads each
+    placements = [line.split(" ", 1) for line in lines if not line.startswith(("start ", "end "))]
     placements = [(gpu, set(cpus.split())) for gpu, cpus in placements if gpu]  # the scripts' own calls, not the probe
     assert {gpu for gpu, _ in placements} == {"3", "5"}
-    cores = sorted(os.sched_getaffinity(0))
     if len(cores) >= 2:  # two runs at once: each on its half of the cores, the same half for the same GPU slot
         halves = {gpu: cpus for gpu, cpus in placements}
         assert len(halves["3"]) == len(halves["5"]) == len(cores) // 2 and not halves["3"] & halves["5"]
