@@ -1,6 +1,7 @@
 """bc.py and fbc.py end to end in the real simulators, the filter, resume, determinism, NaN guard."""
 
 import json
+import re
 import os
 import signal
 import subprocess
@@ -147,11 +148,16 @@ def test_resume_after_kill_equals_uninterrupted(d4rl_file, tmp_path):
     assert proc.wait() == -signal.SIGKILL
     assert not (run / "summary.json").exists()
     done_before_kill = len(read_evals(run))
+    before_kill = read_evals(run)
     assert done_before_kill < 6
 
     resumed = subprocess.run(script + common_args + ["--run-dir", str(run), "--resume"], capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr
-    assert "resuming" in resumed.stdout
+    # it continued, not restarted (a restart gives the same numbers: the runs are seeded): it names the
+    # epoch it continued after, and the rows written before the kill keep their wall-clock times
+    continued_after = int(re.search(r"resuming \S+ after epoch (\d+)", resumed.stdout).group(1))
+    assert 1 <= continued_after <= len(before_kill)
+    assert [r["wall_s"] for r in read_evals(run)[:continued_after]] == [r["wall_s"] for r in before_kill[:continued_after]]
     assert numbers(read_evals(run)) == numbers(read_evals(tmp_path / "full"))
     full, again = (json.loads((d / "summary.json").read_text()) for d in (tmp_path / "full", run))
     assert (full["best_score"], full["final_score"]) == (again["best_score"], again["final_score"])

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -184,10 +185,15 @@ def test_resume_after_kill_equals_uninterrupted(d4rl_file, tmp_path):
     assert proc.wait() == -signal.SIGKILL
     assert not (run / "summary.json").exists()
     assert len(read_evals(run)) < 5
+    before_kill = read_evals(run)
 
     resumed = subprocess.run(script + common_args + ["--run-dir", str(run), "--resume"], capture_output=True, text=True, env=env)
     assert resumed.returncode == 0, resumed.stderr
-    assert "resuming" in resumed.stdout
+    # it continued, not restarted (a restart gives the same numbers: the runs are seeded): it names the
+    # epoch it continued after, and the rows written before the kill keep their wall-clock times
+    continued_after = int(re.search(r"resuming \S+ after epoch (\d+)", resumed.stdout).group(1))
+    assert 1 <= continued_after <= len(before_kill)
+    assert [r["wall_s"] for r in read_evals(run)[:continued_after]] == [r["wall_s"] for r in before_kill[:continued_after]]
     assert numbers(read_evals(run)) == numbers(read_evals(tmp_path / "full"))
     full, again = (torch.load(d / "checkpoint.pt", weights_only=False)["agent"] for d in (tmp_path / "full", run))
     assert all(torch.equal(full["critic"][k], again["critic"][k]) for k in full["critic"])

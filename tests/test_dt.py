@@ -347,7 +347,7 @@ def test_same_seed_same_run(uninterrupted, d4rl_file, tmp_path):
         assert torch.equal(weights(tmp_path / "run")[key], value), key
 
 
-def test_resume_equals_uninterrupted(uninterrupted, d4rl_file, tmp_path, monkeypatch):
+def test_resume_equals_uninterrupted(uninterrupted, d4rl_file, tmp_path, monkeypatch, capsys):
     args = tiny_args(dt, d4rl_file, tmp_path / "run", epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1, final_eval_episodes=1)
     save_atomic = dt.save_atomic
 
@@ -363,11 +363,16 @@ def test_resume_equals_uninterrupted(uninterrupted, d4rl_file, tmp_path, monkeyp
     with pytest.raises(Killed):
         dt.main(args)
     assert len(read_evals(tmp_path / "run")) == 1
+    wall_before_kill = open(tmp_path / "run" / "evals.csv").read().splitlines()[1].split(",")[2]
     monkeypatch.setattr(dt, "save_atomic", save_atomic)
     with pytest.raises(SystemExit, match="--resume"):
         dt.main(args)
     args.resume = True
+    capsys.readouterr()
     dt.main(args)
+    # it continued after epoch 1 (a restart would give the same seeded numbers), keeping epoch 1's row as written
+    assert f"resuming {tmp_path / 'run'} after epoch 1" in capsys.readouterr().out
+    assert open(tmp_path / "run" / "evals.csv").read().splitlines()[1].split(",")[2] == wall_before_kill
     assert read_evals(tmp_path / "run") == read_evals(uninterrupted)
     for key, value in weights(uninterrupted).items():
         assert torch.equal(weights(tmp_path / "run")[key], value), key
