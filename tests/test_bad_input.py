@@ -1,0 +1,49 @@
+"""Bad input found late (after the file opened) through each script as a user runs it: exit 1, one
+line starting `error:`, and no run folder or checkpoint left behind."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fixtures import d4rl_arrays, make_lift_file, write_d4rl
+from test_common import _rewrite_object
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = ["bc", "fbc", "cql", "dt", "fdt"]
+
+
+@pytest.fixture(scope="module")
+def bad_files(tmp_path_factory, d4rl_file, robomimic_file):
+    root = tmp_path_factory.mktemp("bad")
+    arrays = d4rl_arrays([30, 30], ["terminal", "timeout"])
+    arrays["observations"][7, 3] = np.nan
+    flip = lambda obj: np.concatenate([obj[:, :7], -obj[:, 7:10], obj[:, 10:]], axis=1)  # noqa: E731 (robosuite 1.4's vector)
+    return {
+        "nan": (write_d4rl(root / "hopper_nan.hdf5", **arrays), [], "holds NaN or inf"),
+        "env": (d4rl_file, ["--env", "HalfCheetah-v4"], "pass the right --env"),
+        "layout14": (_rewrite_object(robomimic_file, root / "lift_flipped.hdf5", flip), [], "robosuite 1.5"),
+        "no_success": (make_lift_file(root / "lift_failed.hdf5", successes={}), [], "no successful trajectory"),
+        "top_percent": (d4rl_file, ["--top-percent", "150"], "--top-percent must be in (0, 100]"),
+    }
+
+
+# robosuite's check is common.py's, the same for every script: two scripts carry it (a robosuite env takes seconds)
+CASES = [(s, c) for s in SCRIPTS for c in ("nan", "env")] + [("bc", "layout14"), ("dt", "layout14")] + \
+        [(s, c) for s in ("fbc", "fdt") for c in ("no_success", "top_percent")]
+
+
+@pytest.mark.parametrize("script, case", CASES)
+def test_late_bad_input_is_one_line_and_leaves_nothing(script, case, bad_files, tmp_path):
+    path, extra, expected = bad_files[case]
+    run = tmp_path / "run"
+    result = subprocess.run([sys.executable, str(ROOT / "algos" / f"{script}.py"), "--dataset", str(path), "--device", "cpu",
+                             "--eval-envs", "1", "--eval-workers", "0", "--run-dir", str(run), *extra],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1, result.stderr[-2000:]
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and expected in errors[0], result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+    assert not run.exists()
