@@ -81,8 +81,8 @@ class Args:
     """evaluation target return(s), unscaled (default: HalfCheetah 6000, Hopper 3600, Walker2d 5000,
     robomimic 1). With several, each is evaluated on the same episodes and logged as score@<target>;
     the `score` column (and best/final score) is the first target's"""
-    normalize_states: Optional[bool] = None
-    """standardize states with the dataset mean/std (default: on for D4RL, off for robomimic)"""
+    normalize_states: bool = True
+    """standardize states with the dataset mean/std (robomimic too: far closer to the paper's DT than raw states, README)"""
     eval_every: int = 10
     """evaluate every this many epochs (and always after the last)"""
     eval_episodes: int = 50
@@ -342,9 +342,8 @@ def main(args: Args):
     if d4rl and not args.target_return and family not in D4RL_TARGET_RETURNS:
         raise common.DatasetError(f"no default target return for {data.env_id}: pass --target-return")
     targets = list(args.target_return or [D4RL_TARGET_RETURNS[family] if d4rl else ROBOMIMIC_TARGET_RETURN])
-    normalize = args.normalize_states if args.normalize_states is not None else d4rl
-    obs_mean = data.observations.mean(0) if normalize else np.zeros(data.obs_dim)
-    obs_std = data.observations.std(0) + 1e-3 if normalize else np.ones(data.obs_dim)
+    obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
+    obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
     print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
     rtg, observations, actions, timesteps, traj_end = trajectory_tensors(data, rtg_scale, device)
 
@@ -378,7 +377,7 @@ def main(args: Args):
         print(f"resuming {run_dir} after epoch {start_epoch}")
     run_dir.mkdir(parents=True, exist_ok=True)
     config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
-              "num_transitions": len(data.observations), "normalize_states": normalize, "context_len": K,
+              "num_transitions": len(data.observations), "context_len": K,
               "rtg_scale": rtg_scale, "target_return": targets, "last_timestep": int(model.last_timestep),
               "eval_workers": len(envs.workers)}
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))

@@ -299,6 +299,10 @@ def test_tiny_run_robomimic(module, robomimic_file, tmp_path):
     assert config["eval_workers"] == 1  # robomimic: one per usable CPU, at most one per env (eval_envs=1)
     assert summary["num_trajectories"] == (6 if module is dt else 4)  # fdt: the successful demos
     assert 0 <= summary["final_score"] <= 1
+    # states normalized on robomimic too (README), by the statistics of all the data, before FDT's filter
+    assert config["normalize_states"] is True
+    data = common.load_dataset(str(robomimic_file))
+    np.testing.assert_allclose(weights(tmp_path / "run")["obs_mean"].numpy(), data.observations.mean(0), rtol=1e-5)
 
 
 @pytest.mark.parametrize("module", [dt, fdt], ids=["dt", "fdt"])
