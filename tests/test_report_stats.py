@@ -195,3 +195,33 @@ def test_ablation_runs_stay_out_of_the_paper_tables_and_get_their_sections(tmp_p
 def test_no_ablation_section_without_ablation_runs(text):
     md, _, _ = text
     assert "## Ablations" not in md
+
+
+def test_report_reads_the_real_output_of_every_script(d4rl_file, tmp_path):
+    """Not hand-made folders: what bc, fbc, cql, dt (two targets: its score@ columns) and fdt write."""
+    import bc
+    import cql
+    import dt
+    import fbc
+    import fdt
+    import test_bc
+    import test_cql
+    import test_dt
+
+    root = tmp_path / "runs"
+    for seed in (0, 1):
+        for module in (bc, fbc):
+            module.main(test_bc.tiny(module, d4rl_file, root / f"{module.__name__}_{seed}", seed=seed, epochs=1))
+        cql.main(test_cql.tiny(d4rl_file, root / f"cql_{seed}", seed=seed, epochs=1))
+        for module in (dt, fdt):
+            module.main(test_dt.tiny_args(module, d4rl_file, root / f"{module.__name__}_{seed}", seed=seed, epochs=1,
+                                          target_return=(3600.0, 1800.0)))
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, expected_seeds=2))
+    other = md.split("## Other datasets (the score each script logs) — final evaluation")[1].split("##")[0]
+    row = next(line for line in other.splitlines() if line.startswith("| `hopper_tiny`"))
+    cells = [c.strip() for c in row.strip("|").split("|")][1:]
+    assert len(cells) == 5 and all(re.fullmatch(r"\*{0,2}-?\d+\.\d\d ± \d+\.\d\d\*{0,2}", c) for c in cells), row
+    cost = md.split("## Cost")[1].split("##")[0]
+    assert all(f"| {a} | 2 |" in cost for a in ("BC", "CQL", "DT", "FBC", "FDT"))
+    assert "10 finished and 0 unfinished runs" in md and "warning" not in md
+    assert sorted(p.name for p in (tmp_path / "out" / "curves").glob("*.png")) == ["hopper_tiny.png", "hopper_tiny_wallclock.png"]
