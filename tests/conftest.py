@@ -8,7 +8,9 @@
   per test), honouring `Range: bytes=N-`; `http_server.mode` switches it to "normal",
   "drop" (announce the full Content-Length, send `drop_after` bytes, close), "stall" (the same,
   but wait 2 s before closing, so a client's read times out), "404", "500" or "ignore_range"
-  (always 200 with the whole file). Every request is logged in
+  (always 200 with the whole file), "redirect" (302 to /moved/<path>, served there), "no_length"
+  (no Content-Length: the body ends at close) or "wrong_range" (a 206 starting at byte 0 whatever
+  was asked). Every request is logged in
   `http_server.requests`. The server thread lives for the session; its state is reset per test.
 
 The file builders (`write_d4rl`, `write_robomimic`, ...) live in tests/fixtures.py.
@@ -42,7 +44,7 @@ def robomimic_file(tmp_path_factory) -> Path:
 # Local HTTP server
 # ---------------------------------------------------------------------------------------------
 
-MODES = ("normal", "drop", "stall", "404", "500", "ignore_range")
+MODES = ("normal", "drop", "stall", "404", "500", "ignore_range", "redirect", "no_length", "wrong_range")
 
 
 class _Handler(BaseHTTPRequestHandler):
@@ -61,6 +63,14 @@ class _Handler(BaseHTTPRequestHandler):
         if mode == "500":
             return self.send_error(500, "Internal Server Error")
         relative = urllib.parse.unquote(urllib.parse.urlsplit(self.path).path).lstrip("/")
+        if mode == "redirect":  # as the Robomimic host does: the file lives at another address
+            if not relative.startswith("moved/"):
+                self.send_response(302, "Found")
+                self.send_header("Location", f"/moved/{relative}")
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+                return
+            relative = relative.removeprefix("moved/")
         if state.root is None:
             return self.send_error(404, "Not Found")
         file = (state.root / relative).resolve()
@@ -82,10 +92,14 @@ class _Handler(BaseHTTPRequestHandler):
         body = data[start:]
         self.send_response(status)
         self.send_header("Content-Type", "application/octet-stream")
-        self.send_header("Content-Length", str(len(body)))
+        if mode == "no_length":  # the body ends when the connection closes
+            self.close_connection = True
+        else:
+            self.send_header("Content-Length", str(len(body)))
         self.send_header("Accept-Ranges", "none" if mode == "ignore_range" else "bytes")
         if status == 206:
-            self.send_header("Content-Range", f"bytes {start}-{size - 1}/{size}")
+            first = 0 if mode == "wrong_range" else start  # "wrong_range": a range other than the one asked for
+            self.send_header("Content-Range", f"bytes {first}-{size - 1}/{size}")
         self.end_headers()
         if mode in ("drop", "stall"):
             body = body[: state.drop_after]

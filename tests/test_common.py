@@ -974,3 +974,40 @@ def test_a_download_is_validated_before_it_gets_its_final_name(http_server, monk
     with pytest.raises(KeyboardInterrupt):
         common.load_dataset("hopper-medium")
     assert not path.exists()
+
+
+def test_download_resumes_through_a_redirect(http_server, tmp_path):
+    """The Robomimic host redirects before the file: the Range header must survive the redirect."""
+    data = payload()
+    http_server.put("a.hdf5", data)
+    url, target, part = http_server.url("a.hdf5"), tmp_path / "a.hdf5", tmp_path / "a.hdf5.part"
+    part.write_bytes(data[:70_000])
+    http_server.set_mode("redirect")
+    common.download(url, target)
+    assert target.read_bytes() == data and not part.exists()
+    assert [(r["path"], r["range"]) for r in http_server.requests] == [("/a.hdf5", "bytes=70000-"),
+                                                                       ("/moved/a.hdf5", "bytes=70000-")]
+
+
+def test_download_without_content_length_keeps_all_bytes(http_server, tmp_path):
+    data = payload()
+    http_server.put("a.hdf5", data)
+    http_server.set_mode("no_length")
+    target = tmp_path / "a.hdf5"
+    common.download(http_server.url("a.hdf5"), target, chunk_bytes=4096)
+    assert target.read_bytes() == data
+
+
+def test_download_refuses_a_range_other_than_asked_and_starts_over(http_server, tmp_path):
+    data = payload()
+    http_server.put("a.hdf5", data)
+    url, target, part = http_server.url("a.hdf5"), tmp_path / "a.hdf5", tmp_path / "a.hdf5.part"
+    part.write_bytes(data[:70_000])
+    http_server.set_mode("wrong_range")
+    with pytest.raises(DatasetError) as excinfo:
+        common.download(url, target)
+    assert "a range other than the one asked for" in one_line(excinfo)
+    assert not target.exists() and not part.exists()  # appending it would have corrupted the file
+    http_server.set_mode("normal")
+    common.download(url, target)
+    assert target.read_bytes() == data
