@@ -7,6 +7,7 @@ by hand (tests/fixtures.py). The last section checks the real files in SHARED_DA
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import socket
@@ -1011,3 +1012,21 @@ def test_download_refuses_a_range_other_than_asked_and_starts_over(http_server, 
     http_server.set_mode("normal")
     common.download(url, target)
     assert target.read_bytes() == data
+
+
+def test_a_robosuite_14_controller_config_plays_as_its_15_form():
+    """robomimic files made with robosuite <= 1.4 carry one arm's controller config ("control_delta",
+    no "body_parts"); robosuite 1.5 rejects it as such. Converted, it must steer the robot exactly as
+    the 1.5 config of the same controller does."""
+    new = lift_env_args()
+    right = {k: v for k, v in new["env_kwargs"]["controller_configs"]["body_parts"]["right"].items()
+             if k not in ("gripper", "input_type", "input_ref_frame")}
+    old = json.loads(json.dumps(new))
+    old["env_kwargs"]["controller_configs"] = {**right, "control_delta": True}  # the 1.4 layout
+    trails = []
+    for env_args in (new, old):
+        env = common.RobosuiteEnv(env_args)
+        rng = np.random.default_rng(0)
+        trails.append(np.stack([env.reset(seed=3)[0]] + [env.step(rng.uniform(-1, 1, 7))[0] for _ in range(10)]))
+    np.testing.assert_array_equal(trails[0], trails[1])
+    assert np.abs(trails[0][-1] - trails[0][0]).max() > 1e-3  # the actions moved the robot
