@@ -1030,3 +1030,40 @@ def test_a_robosuite_14_controller_config_plays_as_its_15_form():
         trails.append(np.stack([env.reset(seed=3)[0]] + [env.step(rng.uniform(-1, 1, 7))[0] for _ in range(10)]))
     np.testing.assert_array_equal(trails[0], trails[1])
     assert np.abs(trails[0][-1] - trails[0][0]).max() > 1e-3  # the actions moved the robot
+
+
+def test_robosuite_episodes_end_at_success_and_at_the_horizon_and_success_is_latched():
+    env = common.RobosuiteEnv(lift_env_args())
+    # the horizon: 400 steps of holding still, truncated on the last one only, never a success
+    env.reset(seed=0)
+    ends = [env.step(np.zeros(7))[2:4] for _ in range(common.ROBOMIMIC_HORIZON)]
+    assert ends[-1] == (False, True) and all(end == (False, False) for end in ends[:-1])
+    # success: the cube lifted 20 cm above the table pays 1 and ends the episode at once
+    env.reset(seed=0)
+    cube = env.env.cube.joints[0]
+    qpos = env.env.sim.data.get_joint_qpos(cube).copy()
+    qpos[2] += 0.2
+    env.env.sim.data.set_joint_qpos(cube, qpos)
+    env.env.sim.forward()
+    _, reward, terminated, truncated, info = env.step(np.zeros(7))
+    assert (reward, terminated, truncated, info["success"]) == (1.0, True, False, True)
+
+    # in a batch, a success stays counted after the task undoes it, and an ended env is not stepped again
+    class SucceedsAtStep2EndsAt3(gym.Env):
+        observation_space = gym.spaces.Box(-1, 1, (1,))
+        action_space = gym.spaces.Box(-1, 1, (1,))
+
+        def reset(self, *, seed=None, options=None):
+            self.t = 0
+            return np.zeros(1, np.float32), {}
+
+        def step(self, action):
+            self.t += 1
+            assert self.t <= 3, "stepped after its episode ended"
+            return np.zeros(1, np.float32), float(self.t == 2), self.t == 3, False, {"success": self.t == 2}
+
+    envs = common.BatchedEnvs([SucceedsAtStep2EndsAt3(), SucceedsAtStep2EndsAt3()])
+    envs.reset([0, 1])
+    for _ in range(3):
+        envs.step(np.zeros((2, 1)))
+    assert envs.successes.tolist() == [True, True] and envs.done.all()
