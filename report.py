@@ -396,8 +396,40 @@ def build_tables(runs, algos, metric) -> list[Table]:
     return tables
 
 
-def table_markdown(table: Table, algos, expected: int) -> str:
-    header = "| Dataset | " + " | ".join(a.upper() for a in algos) + " |"
+def run_budget(run: Run) -> Optional[tuple[int, int, int]]:
+    """(gradient steps, batch size, context length: 1 without one) a run was given, from its config."""
+    c = run.config
+    if not {"epochs", "steps_per_epoch", "batch_size"} <= c.keys():
+        return None
+    return int(c["epochs"]) * int(c["steps_per_epoch"]), int(c["batch_size"]), int(c.get("context_len") or 1)
+
+
+def table_budgets(table: Table, runs: list[Run], algos) -> dict:
+    """algo -> the distinct budgets of its finished runs on the table's datasets, when they are not all
+    the same across methods; {} when every method had the same (the paper sweep: nothing to say)."""
+    datasets = {d for _, cells, _ in table.rows for c in cells.values() for d in c.datasets}
+    budgets = {a: sorted({b for r in runs if r.algo == a and r.dataset in datasets and r.finished
+                          and (b := run_budget(r)) is not None}) for a in algos}
+    budgets = {a: b for a, b in budgets.items() if b}
+    return budgets if len({tuple(b) for b in budgets.values()}) > 1 else {}
+
+
+def budget_line(budgets: dict) -> tuple[str, set]:
+    """The line naming each method's budget, and the methods under a tenth of the largest ("cost only")."""
+    samples = {a: max(steps * batch * k for steps, batch, k in b) for a, b in budgets.items()}
+    steps_of = {a: max(steps for steps, _, _ in b) for a, b in budgets.items()}
+    # 50 steps of batch 512 x 20 see half the samples of 10,000 steps of batch 100, and learn nothing
+    cost_only = {a for a in budgets if samples[a] < max(samples.values()) / 10 or steps_of[a] < max(steps_of.values()) / 10}
+    parts = [f"{a.upper()} " + " or ".join(f"{steps:,} steps × batch {batch}" + (f" × K {k}" if k > 1 else "")
+                                           for steps, batch, k in b) + f" = {samples[a]:,} samples" for a, b in budgets.items()]
+    return ("Budgets differ between the methods of this table (gradient steps × batch × context length): "
+            + "; ".join(parts) + ". (cost only): under a tenth of the largest in gradient steps or in samples, a budget "
+            "that measures a method's cost, not what it can learn."), cost_only
+
+
+def table_markdown(table: Table, algos, expected: int, budgets: Optional[dict] = None) -> str:
+    note, cost_only = budget_line(budgets) if budgets else ("", set())
+    header = "| Dataset | " + " | ".join(a.upper() + (" (cost only)" if a in cost_only else "") for a in algos) + " |"
     lines = [header, "|" + "---|" * (len(algos) + 1)]
     for label, cells, is_average in table.rows:
         label = f"**{label}**" if is_average else label
@@ -405,6 +437,8 @@ def table_markdown(table: Table, algos, expected: int) -> str:
     if table.sources:
         lines.append("")
         lines.append("Rows from local files: " + "; ".join(table.sources) + ".")
+    if note:
+        lines += ["", note]
     return "\n".join(lines)
 
 
@@ -460,6 +494,33 @@ def cost_rows(runs, algos, reference="fbc"):
             row.update(params_x_ref=1.0, train_s_x_ref=1.0, step_time_x_ref=1.0, ratio_datasets=len(shared))
         rows.append(row)
     return rows
+
+
+def equal_time_sentence(runs: list[Run], algos, dataset: str, label: str) -> Optional[str]:
+    """Each method's best score within the smallest total train time among the methods on `dataset`
+    (mean over its finished seeds): the paper's cost claim as a measured statement. The train time
+    at an evaluation is the run's train_seconds x its share of the gradient steps (steps run at one
+    speed)."""
+    mine = {a: [r for r in runs if r.algo == a and r.dataset == dataset and r.finished and "step" in r.evals
+                and {"epochs", "steps_per_epoch"} <= r.config.keys()] for a in algos}
+    mine = {a: rs for a, rs in mine.items() if rs}
+    if len(mine) < 2:
+        return None
+    train = {a: float(np.mean([float(r.summary["train_seconds"]) for r in rs])) for a, rs in mine.items()}
+    shortest = min(train, key=train.get)
+    budget = train[shortest]
+    parts = []
+    for a, rs in mine.items():
+        bests = []
+        for r in rs:
+            clock = float(r.summary["train_seconds"]) * r.evals["step"] / (r.config["epochs"] * r.config["steps_per_epoch"])
+            within = r.evals["score"][clock <= budget * (1 + 1e-9)]
+            if len(within):
+                bests.append(float(within.max()))
+        parts.append(f"{a.upper()} {np.mean(bests):.2f}" + (f" (n={len(bests)})" if len(bests) != len(rs) else "")
+                     if bests else f"{a.upper()} — (no evaluation that early)")
+    return (f"{label}: within {budget:.0f} s of training ({shortest.upper()}'s total, the shortest), the best score "
+            f"reached: {', '.join(parts)} (mean over seeds).")
 
 
 def cost_markdown(rows, reference="fbc") -> str:
@@ -899,7 +960,8 @@ def main(args: Args) -> str:
         md.append("No runs found.")
     for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
         for table in build_tables(runs, algos, metric) if algos else []:
-            md += [f"## {table.title} — {heading}", "", table_markdown(table, algos, args.expected_seeds), ""]
+            md += [f"## {table.title} — {heading}", "",
+                   table_markdown(table, algos, args.expected_seeds, table_budgets(table, runs, algos)), ""]
             csv_rows += list(table_csv_rows(table, algos, metric, args.expected_seeds))
     with open(out / "tables.csv", "w", newline="") as f:
         fields = ["table", "metric", "row", "algo", "mean", "std", "n", "expected_n", "unfinished",
@@ -927,6 +989,14 @@ def main(args: Args) -> str:
     costs = cost_rows(runs, algos)
     if costs:
         md += ["## Cost", "", cost_markdown(costs), ""]
+    rows_of, _, _ = assign_rows(runs)
+    label_of = {dataset: row_label(*place) for place, dataset in rows_of.items()}
+    sentences = [s for d in sorted({r.dataset for r in runs if r.finished})
+                 if (s := equal_time_sentence(runs, algos, d, label_of.get(d, f"`{d}`")))]
+    if sentences:
+        md += ["## Equal training time", "",
+               "What each method reached in the training time of the fastest one (the paper's cost claim, measured; "
+               "the wall-clock curves show the whole race).", ""] + [f"- {s}" for s in sentences] + [""]
     with open(out / "cost.csv", "w", newline="") as f:
         fields = ["algo", "runs", "params_min", "params_max", "grad_steps_per_run", "train_s_per_run", "eval_s_per_run",
                   "grad_steps_per_s", "params_x_ref", "train_s_x_ref", "step_time_x_ref", "ratio_datasets"]

@@ -225,3 +225,49 @@ def test_report_reads_the_real_output_of_every_script(d4rl_file, tmp_path):
     assert all(f"| {a} | 2 |" in cost for a in ("BC", "CQL", "DT", "FBC", "FDT"))
     assert "10 finished and 0 unfinished runs" in md and "warning" not in md
     assert sorted(p.name for p in (tmp_path / "out" / "curves").glob("*.png")) == ["hopper_tiny.png", "hopper_tiny_wallclock.png"]
+
+
+def set_config(run, **fields):
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, **fields}))
+
+
+def set_summary(run, **fields):
+    summary = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").write_text(json.dumps({**summary, **fields}))
+
+
+def test_unequal_budgets_get_a_budget_line_and_cost_only_marks(tmp_path):
+    root = tmp_path / "runs"
+    for seed in (0, 1):
+        set_config(make_run(root, "fbc", "hopper-medium", seed, 60.0), batch_size=100)  # 2 x 1000 steps
+        set_config(make_run(root, "bc", "hopper-medium", seed, 50.0), batch_size=100)
+        set_config(make_run(root, "dt", "hopper-medium", seed, 2.0), batch_size=512, context_len=20, epochs=2,
+                   steps_per_epoch=25)  # 50 steps: half FBC's samples, 1/40 of its steps
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False,
+                                 expected_seeds=2))
+    table = md.split("## Table 1: sparsified D4RL, normalized score — final evaluation")[1].split("\n## ")[0]
+    assert "| Dataset | BC | DT (cost only) | FBC |" in table
+    assert ("BC 2,000 steps × batch 100 = 200,000 samples; DT 50 steps × batch 512 × K 20 = 512,000 samples; "
+            "FBC 2,000 steps × batch 100 = 200,000 samples") in table
+
+
+def test_equal_budgets_print_nothing_extra(tmp_path):
+    root = tmp_path / "runs"
+    for seed in (0, 1):
+        for algo in ("bc", "fbc", "dt"):
+            set_config(make_run(root, algo, "hopper-medium", seed, 50.0), batch_size=256, context_len=1)
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
+    assert "Budgets differ" not in md and "(cost only)" not in md
+
+
+def test_the_equal_training_time_sentence_matches_a_hand_computation(tmp_path):
+    root = tmp_path / "runs"
+    # FBC: 2000 steps in 6.67 s, scores 60 at step 1000 (3.33 s), 70 at 2000 (6.67 s)
+    # DT: 2000 steps in 12 s, scores 40 / 80 at step 1000 (6 s), 90 at 2000 (12 s): only its first counts
+    for seed in (0, 1):
+        make_run(root, "fbc", "hopper-medium", seed, 70.0, best=60.0)
+        set_summary(make_run(root, "dt", "hopper-medium", seed, 90.0, best=(40.0, 80.0)[seed]), train_seconds=12.0)
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
+    assert ("- Hopper - Medium: within 7 s of training (FBC's total, the shortest), the best score reached: "
+            "DT 60.00, FBC 70.00 (mean over seeds).") in md
