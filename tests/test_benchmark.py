@@ -235,3 +235,21 @@ def test_each_ablation_profile_lists_its_runs(tmp_path, profile, algos, datasets
     quick = commands(bench("--profile", f"{profile}-quick", "--dry-run", cwd=tmp_path).stdout)
     assert len(quick) == len(algos) * 2 * 3 * len(settings)  # the quick profile's 2 Hopper sets, 3 seeds
     assert all("--steps-per-epoch" in c for c in quick)
+
+
+def test_the_scripts_run_from_outside_the_checkout_on_a_non_editable_install(tmp_path, d4rl_file):
+    """README: `python algos/<x>.py` finds `common` once the project is installed, editable or not.
+    Here a non-editable copy (pip install --no-deps --target) comes first on the path, and the
+    script runs from another folder."""
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
+                    str(site), str(ROOT)], check=True, capture_output=True, timeout=300)
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    where = subprocess.run([sys.executable, "-c", "import common; print(common.__file__)"], cwd=tmp_path, env=env,
+                           capture_output=True, text=True, check=True).stdout.strip()
+    assert Path(where).parent == site  # the installed copy, not the checkout's
+    run = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(ROOT / "algos" / "bc.py"), "--dataset", str(d4rl_file), *TINY,
+                           "--run-dir", str(run)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (run / "summary.json").exists()

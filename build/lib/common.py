@@ -1,0 +1,927 @@
+"""What the dataset decides, shared by every algorithm in `algos/`.
+
+The data path, one function per step:
+    resolve a name or a path  ->  download (cached)  ->  parse to trajectories
+    ->  sparsify the rewards  ->  evaluation env  ->  score.
+
+Everything an algorithm needs is on the `OfflineDataset` that `load_dataset` returns.
+Errors a user can act on (bad name, bad file, no network, ...) are raised as `DatasetError`
+with a one-line message; the scripts print it and exit with status 1.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import gc
+import http.client
+import json
+import os
+import re
+import signal
+import socket
+import sys
+import urllib.error
+import urllib.request
+import warnings
+from pathlib import Path
+from typing import Callable
+
+if not os.environ.get("DISPLAY"):  # --capture-video on a headless machine: MuJoCo's EGL backend (read at import)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import h5py
+import numpy as np
+
+# ---------------------------------------------------------------------------------------------
+# Registry
+# ---------------------------------------------------------------------------------------------
+
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2"
+ROBOMIMIC_URL = "https://huggingface.co/datasets/robomimic/robomimic_datasets/resolve/main/v1.5"
+
+# env family -> (gymnasium name, D4RL reference min (random) and max (expert) returns)
+D4RL_ENVS = {
+    "halfcheetah": ("HalfCheetah", -280.178953, 12135.0),
+    "hopper": ("Hopper", -20.272305, 3234.3),
+    "walker2d": ("Walker2d", 1.629008, 4592.3),
+}
+D4RL_SPLITS = ("medium", "medium-replay", "medium-expert")
+D4RL_ENV_VERSION = "v4"  # v4 keeps the MuJoCo model of the v3 envs the D4RL v2 data came from
+D4RL_MAX_EPISODE_STEPS = 1000
+
+# dataset name -> (task folder in the robomimic repo, robosuite env name); -dense: the MG files with
+# robomimic's shaped per-step rewards, for --reward dense
+ROBOMIMIC_SETS = {"lift-mg": ("lift", "Lift"), "can-mg": ("can", "PickPlaceCan"),
+                  "lift-mg-dense": ("lift", "Lift"), "can-mg-dense": ("can", "PickPlaceCan")}
+ROBOMIMIC_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
+ROBOMIMIC_HORIZON = 400
+ROBOSUITE_CONTROL_FREQ = 20  # robosuite's default actions per second
+
+DATASETS = tuple(f"{env}-{split}" for env in D4RL_ENVS for split in D4RL_SPLITS) + tuple(ROBOMIMIC_SETS)
+
+D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+MINARI_ID = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*-v[0-9]+")  # mujoco/hopper/medium-v0, my-set-v1
+REWARD_MODES = ("sparse", "dense")  # the paper's sparse(ified) rewards, or the file's own per-step ones
+
+
+class DatasetError(Exception):
+    """A problem the user can act on (bad name, bad file, no network, a dead evaluation worker); its
+    message is one line."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Resolve a name or path, and download
+# ---------------------------------------------------------------------------------------------
+
+
+def cache_dir() -> Path:
+    """D4RL's own cache folder, so files D4RL users already have are reused."""
+    return Path(os.environ.get("D4RL_DATASET_DIR", "~/.d4rl/datasets")).expanduser()
+
+
+def dataset_url(name: str) -> str:
+    """Canonical download URL of a registered dataset name (`-v2` suffix optional)."""
+    name = canonical_name(name)
+    if name in ROBOMIMIC_SETS:
+        return f"{ROBOMIMIC_URL}/{ROBOMIMIC_SETS[name][0]}/mg/{_robomimic_file(name)}.hdf5"
+    env, split = name.split("-", 1)
+    return f"{D4RL_URL}/{env}_{split.replace('-', '_')}-v2.hdf5"
+
+
+def cache_path(name: str) -> Path:
+    """Where a registered dataset lives on disk: D4RL's file name, robomimic's beside it."""
+    name = canonical_name(name)
+    if name in ROBOMIMIC_SETS:
+        return cache_dir() / f"robomimic_{ROBOMIMIC_SETS[name][0]}_mg_{_robomimic_file(name)}.hdf5"
+    return cache_dir() / dataset_url(name).rsplit("/", 1)[1]
+
+
+def _robomimic_file(name: str) -> str:
+    return "low_dim_dense_v15" if name.endswith("-dense") else "low_dim_sparse_v15"
+
+
+def canonical_name(name: str) -> str:
+    """`hopper-medium-replay-v2` -> `hopper-medium-replay`; raises on an unknown name."""
+    base = name.lower().removesuffix("-v2")
+    if base not in DATASETS:
+        raise DatasetError(
+            f"unknown dataset {name!r}: use one of {', '.join(DATASETS)}, or a path to an .hdf5 file"
+        )
+    return base
+
+
+def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float = 30.0,
+             validate: Callable[[Path], object] | None = None) -> Path:
+    """Fetch `url` to `path` through `<path>.part`, resuming a previous partial transfer.
+
+    The final name only ever holds a complete, valid file: it appears by an atomic rename once every
+    byte the server announced has arrived and `validate(<path>.part)` (if given) has passed; a file
+    that fails it is deleted. An interrupted transfer leaves `<path>.part` for the next call to
+    resume with an HTTP Range request (or restart if the server ignores Range).
+    """
+    from tqdm import tqdm
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    part = path.with_name(path.name + ".part")
+    have = part.stat().st_size if part.exists() else 0
+    request = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
+    place_hint = f"download it yourself and place it at {path}"
+    try:
+        response = urllib.request.urlopen(request, timeout=timeout_s)
+    except urllib.error.HTTPError as err:
+        if err.code == 416 and have:  # the partial file is already complete
+            return _validate_and_rename(part, path, validate)
+        raise DatasetError(f"server answered {err.code} {err.reason} for {url}: {place_hint}") from None
+    except (urllib.error.URLError, OSError) as err:
+        reason = getattr(err, "reason", err)
+        raise DatasetError(f"cannot reach {url} ({reason}): {place_hint}") from None
+
+    with response:
+        if response.status == 206:
+            resumed_at = re.match(r"bytes (\d+)-", response.headers.get("Content-Range", ""))
+            if not resumed_at or int(resumed_at.group(1)) != have:
+                part.unlink()
+                raise DatasetError(f"{url} answered a range other than the one asked for; run again to start over")
+            total = have + int(response.headers.get("Content-Length", 0))
+            mode = "ab"
+        else:  # the server ignored the Range request and sent the whole file
+            have, mode = 0, "wb"
+            total = int(response.headers.get("Content-Length", 0))
+        try:
+            with open(part, mode) as out, tqdm(
+                total=total or None, initial=have, unit="B", unit_scale=True, desc=path.name
+            ) as bar:
+                while chunk := response.read(chunk_bytes):
+                    out.write(chunk)
+                    bar.update(len(chunk))
+        except (http.client.IncompleteRead, ConnectionError, socket.timeout, OSError) as err:
+            raise DatasetError(
+                f"download of {url} interrupted at {part.stat().st_size} bytes ({type(err).__name__}); "
+                f"run again to resume from {part}"
+            ) from None
+    got = part.stat().st_size
+    if total and got != total:
+        raise DatasetError(
+            f"download of {url} stopped at {got} of {total} bytes; run again to resume from {part}"
+        )
+    return _validate_and_rename(part, path, validate)
+
+
+def _validate_and_rename(part: Path, path: Path, validate: Callable[[Path], object] | None) -> Path:
+    """`part` to its final name `path`, after `validate(part)` passed (so a kill in between leaves no
+    unvalidated file where later runs would trust it); an invalid file is deleted."""
+    if validate is not None:
+        try:
+            validate(part)
+        except DatasetError as err:
+            part.unlink()
+            raise DatasetError(f"downloaded file was not valid and has been deleted ({err})") from None
+    os.replace(part, path)
+    return path
+
+
+def fetch(name: str) -> Path:
+    """Path of a registered dataset, downloaded into the cache (and validated) if missing."""
+    path = cache_path(name)
+    if not path.exists():
+        download(dataset_url(name), path, validate=detect_layout)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Parse to trajectories
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class OfflineDataset:
+    """Transitions of whole trajectories laid back to back, with sparse rewards (or, with
+    `reward == "dense"`, the file's own).
+
+    Trajectory i covers rows `traj_starts[i] : traj_starts[i] + traj_lengths[i]`.
+    """
+
+    name: str  # registered name, or the file's stem for a local path
+    benchmark: str  # "d4rl", "robomimic" or "minari"
+    env_id: str  # gymnasium id ("Hopper-v4"; minari: its eval env's) or robosuite env name ("Lift")
+    observations: np.ndarray  # (N, obs_dim) float32
+    actions: np.ndarray  # (N, act_dim) float32
+    next_observations: np.ndarray  # (N, obs_dim) float32
+    rewards: np.ndarray  # (N,) float64, sparse (see `sparsify`), or the file's per-step rewards if dense
+    terminals: np.ndarray  # (N,) bool, as in the file (a timeout is not a terminal)
+    traj_starts: np.ndarray  # (M,) int64
+    traj_lengths: np.ndarray  # (M,) int64
+    traj_returns: np.ndarray  # (M,) float64: D4RL total return; robomimic 1 if successful else 0
+    env_args: dict | None = None  # robomimic: the file's env_args (robosuite.make arguments); minari: id, ref scores
+    reward: str = "sparse"  # one of REWARD_MODES
+
+    @property
+    def obs_dim(self) -> int:
+        return self.observations.shape[1]
+
+    @property
+    def act_dim(self) -> int:
+        return self.actions.shape[1]
+
+    @property
+    def num_trajectories(self) -> int:
+        return len(self.traj_starts)
+
+    def select(self, keep: np.ndarray) -> "OfflineDataset":
+        """The dataset restricted to the trajectories where `keep` (shape (M,), bool) is True."""
+        rows = np.repeat(keep, self.traj_lengths)
+        lengths = self.traj_lengths[keep]
+        return dataclasses.replace(
+            self,
+            observations=self.observations[rows],
+            actions=self.actions[rows],
+            next_observations=self.next_observations[rows],
+            rewards=self.rewards[rows],
+            terminals=self.terminals[rows],
+            traj_starts=np.concatenate([[0], np.cumsum(lengths)])[:-1].astype(np.int64),  # [] if none kept
+            traj_lengths=lengths,
+            traj_returns=self.traj_returns[keep],
+        )
+
+    def subsample(self, fraction: float, seed: int) -> "OfflineDataset":
+        """round(fraction x M) >= 1 whole trajectories drawn without replacement by `seed`, in file order:
+        the same ones for every algorithm at the same seed."""
+        if not 0 < fraction <= 1:
+            raise DatasetError(f"--data-fraction must be in (0, 1], got {fraction}")
+        if fraction == 1:
+            return self
+        count = max(1, round(fraction * self.num_trajectories))
+        keep = np.zeros(self.num_trajectories, dtype=bool)
+        keep[np.random.default_rng(seed).choice(self.num_trajectories, count, replace=False)] = True
+        return self.select(keep)
+
+    def make_env(self, check: bool = True) -> gym.Env:
+        """One evaluation env; with `check`, fail clearly if its observations do not match the data."""
+        return make_eval_env(self.benchmark, self.env_id, self.env_args, self.observations if check else None)
+
+    def make_envs(self, num_envs: int, workers: int | None = None, capture_video: bool = False) -> "BatchedEnvs":
+        """`num_envs` evaluation envs that step together (the first one checked against the data), in
+        `workers` processes (0: in this one; None: `default_eval_workers` of the benchmark). With
+        `capture_video` the first env renders and keeps its episodes' frames (`BatchedEnvs.save_video`)."""
+        workers = min(num_envs, default_eval_workers(self.benchmark) if workers is None else workers)
+        rows = self.observations[:: max(1, len(self.observations) // 500)]  # what the check reads, not the whole data
+        make_env = functools.partial(_make_batch_env, self.benchmark, self.env_id, self.env_args, rows, capture_video)
+        if workers <= 0:
+            return BatchedEnvs([make_env(i) for i in range(num_envs)])
+        return BatchedEnvs.in_workers(make_env, num_envs, workers, self.env_id)
+
+    def score(self, episode_returns: np.ndarray, episode_successes: np.ndarray) -> np.ndarray:
+        """Per-episode score: D4RL normalized return x100 (0 = random, 100 = expert); robomimic 0/1;
+        minari its normalized score x100 (minari.get_normalized_score's formula) or, without
+        reference scores in the dataset, the return."""
+        if self.benchmark == "d4rl":
+            return normalized_score(self.env_id, episode_returns)
+        if self.benchmark == "minari":
+            low, high = self.env_args["ref_min_score"], self.env_args["ref_max_score"]
+            returns = np.asarray(episode_returns, dtype=np.float64)
+            return returns if low is None or high is None else 100.0 * (returns - low) / (high - low)
+        return np.asarray(episode_successes, dtype=np.float64)
+
+    @property
+    def score_name(self) -> str:
+        """What `score` measures, for summaries and reports."""
+        if self.benchmark == "minari":
+            no_refs = self.env_args["ref_min_score"] is None or self.env_args["ref_max_score"] is None
+            return "return (the dataset has no reference scores)" if no_refs else "Minari normalized score x100"
+        return "D4RL normalized score x100" if self.benchmark == "d4rl" else "success rate"
+
+
+def detect_layout(path: Path) -> str:
+    """"d4rl" or "robomimic" after checking the file opens, has the keys and consistent lengths."""
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise DatasetError(
+            f"{path} is not a readable HDF5 file ({err}); if it is a truncated download, delete it and run again"
+        ) from None
+    with f:
+        if "data" in f:
+            _check_robomimic(f, path)
+            return "robomimic"
+        missing = [k for k in D4RL_KEYS if k not in f]
+        if len(missing) < len(D4RL_KEYS):
+            if missing:
+                raise DatasetError(f"{path} lacks the D4RL keys {missing}")
+            lengths = {k: len(f[k]) for k in D4RL_KEYS}
+            if len(set(lengths.values())) != 1:
+                raise DatasetError(f"{path} has arrays of different lengths: {lengths}")
+            if not lengths["observations"]:
+                raise DatasetError(f"{path} holds no transitions")
+            return "d4rl"
+    raise DatasetError(
+        f"{path} has neither the D4RL layout ({', '.join(D4RL_KEYS)}) nor the robomimic one (data/demo_N)"
+    )
+
+
+def _check_robomimic(f: h5py.File, path: Path) -> None:
+    if "env_args" not in f["data"].attrs:
+        raise DatasetError(f"{path}: data/ lacks the env_args attribute")
+    demos = list(f["data"].keys())
+    if not demos:
+        raise DatasetError(f"{path}: data/ holds no demos")
+    for demo in demos:
+        group = f["data"][demo]
+        keys = ["actions", "rewards", "dones"] + [f"{o}/{k}" for o in ("obs", "next_obs") for k in ROBOMIMIC_OBS_KEYS]
+        missing = [k for k in keys if k not in group]
+        if missing:
+            raise DatasetError(f"{path}: data/{demo} lacks {missing}")
+        lengths = {k: len(group[k]) for k in keys}
+        if len(set(lengths.values())) != 1:
+            raise DatasetError(f"{path}: data/{demo} has arrays of different lengths: {lengths}")
+
+
+def _demo_index(name: str) -> int:
+    match = re.fullmatch(r"demo_(\d+)", name)
+    return int(match.group(1)) if match else -1
+
+
+def trajectory_bounds(ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and lengths of trajectories from per-row end flags; a trailing piece is kept."""
+    last = np.flatnonzero(ends)
+    if len(last) == 0 or last[-1] != len(ends) - 1:
+        last = np.append(last, len(ends) - 1)
+    starts = np.concatenate([[0], last[:-1] + 1])
+    return starts.astype(np.int64), (last + 1 - starts).astype(np.int64)
+
+
+def sparsify(rewards: np.ndarray, traj_starts: np.ndarray, traj_lengths: np.ndarray) -> np.ndarray:
+    """The paper's sparsified rewards: 0 everywhere, each trajectory's total on its last step.
+
+    Totals are summed in float64 and stored in float64, so each trajectory's sum is preserved.
+    """
+    totals = np.add.reduceat(rewards.astype(np.float64), traj_starts)
+    sparse = np.zeros(len(rewards), dtype=np.float64)
+    sparse[traj_starts + traj_lengths - 1] = totals
+    return sparse
+
+
+def sparse_success_rewards(successes: np.ndarray, traj_starts: np.ndarray, traj_lengths: np.ndarray, n: int) -> np.ndarray:
+    """Robomimic's sparse rewards: 1 on the last step of a successful trajectory, else 0."""
+    sparse = np.zeros(n, dtype=np.float64)
+    sparse[(traj_starts + traj_lengths - 1)[successes]] = 1.0
+    return sparse
+
+
+def _d4rl_env_id(path: Path, env: str | None, f: h5py.File) -> str:
+    """gymnasium id for a D4RL-layout file: the override, else the family the file name starts with."""
+    choice = env or path.stem
+    for family, (gym_name, _, _) in D4RL_ENVS.items():
+        if env and re.fullmatch(f"{gym_name}-v[0-9]+", env):  # an explicit gymnasium id, kept as given
+            return env
+        if choice.lower() == family or choice.lower().startswith(family + "_") or choice.lower().startswith(family + "-"):
+            return f"{gym_name}-{D4RL_ENV_VERSION}"
+    if env is None and "env" in f.attrs:
+        return _d4rl_env_id(path, str(f.attrs["env"]), f)
+    families = ", ".join(D4RL_ENVS)
+    raise DatasetError(
+        f"cannot tell the env of {path}: pass --env ({families}, or a gymnasium id like Hopper-v5)"
+    )
+
+
+def _check_finite(path: Path, **arrays: np.ndarray) -> None:
+    for key, array in arrays.items():
+        if not np.isfinite(array).all():
+            bad = int(np.argwhere(~np.isfinite(array))[0][0])
+            raise DatasetError(f"{path}: {key} holds NaN or inf (first at row {bad}); the file is unusable")
+
+
+def load_d4rl(path: Path, name: str, env: str | None = None, reward: str = "sparse") -> OfflineDataset:
+    """Parse a D4RL-layout file: trajectories end at `terminals` OR `timeouts`; rewards sparsified
+    (or, dense, as in the file)."""
+    with h5py.File(path, "r") as f:
+        env_id = _d4rl_env_id(path, env, f)
+        arrays = {k: f[k][()] for k in D4RL_KEYS}
+    obs = arrays["observations"].astype(np.float32, copy=False)
+    actions = arrays["actions"].astype(np.float32, copy=False)
+    next_obs = arrays["next_observations"].astype(np.float32, copy=False)
+    _check_finite(path, observations=obs, actions=actions, next_observations=next_obs, rewards=arrays["rewards"])
+    terminals = arrays["terminals"].astype(bool)
+    starts, lengths = trajectory_bounds(terminals | arrays["timeouts"].astype(bool))
+    sparse = sparsify(arrays["rewards"], starts, lengths)
+    return OfflineDataset(
+        name=name, benchmark="d4rl", env_id=env_id, observations=obs, actions=actions, next_observations=next_obs,
+        rewards=sparse if reward == "sparse" else arrays["rewards"].astype(np.float64), terminals=terminals,
+        traj_starts=starts, traj_lengths=lengths, traj_returns=sparse[starts + lengths - 1].copy(), reward=reward,
+    )
+
+
+def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineDataset:
+    """Parse a robomimic-layout file: one trajectory per demo, obs = ROBOMIMIC_OBS_KEYS concatenated.
+
+    Sparse: 1 on the last step of a successful demo; dense: the file's rewards. A demo is successful
+    if any of its rewards is robosuite's success reward, 1 (it may drop back to 0 after success;
+    the dense files' shaped rewards stay below 1 until the task is done).
+    """
+    with h5py.File(path, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        demos = sorted(f["data"].keys(), key=_demo_index)
+        parts = {k: [] for k in ("obs", "next_obs", "actions", "rewards", "dones")}
+        for demo in demos:
+            group = f["data"][demo]
+            for k in ("obs", "next_obs"):
+                parts[k].append(np.concatenate([group[k][o][()].astype(np.float32) for o in ROBOMIMIC_OBS_KEYS], axis=1))
+            for k in ("actions", "rewards", "dones"):
+                parts[k].append(group[k][()])
+    lengths = np.array([len(a) for a in parts["actions"]], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    obs, next_obs = np.concatenate(parts["obs"]), np.concatenate(parts["next_obs"])
+    actions = np.concatenate(parts["actions"]).astype(np.float32)
+    _check_finite(path, observations=obs, actions=actions, next_observations=next_obs,
+                  rewards=np.concatenate(parts["rewards"]))
+    successes = np.array([(r >= 1 - 1e-4).any() for r in parts["rewards"]])  # robosuite scales success to 1.0
+    rewards = (sparse_success_rewards(successes, starts, lengths, len(obs)) if reward == "sparse"
+               else np.concatenate(parts["rewards"]).astype(np.float64))
+    return OfflineDataset(
+        name=name, benchmark="robomimic", env_id=env_args["env_name"], observations=obs, actions=actions,
+        next_observations=next_obs, rewards=rewards, terminals=np.concatenate(parts["dones"]).astype(bool),
+        traj_starts=starts, traj_lengths=lengths, traj_returns=successes.astype(np.float64), env_args=env_args,
+        reward=reward,
+    )
+
+
+def load_dataset(name_or_path: str, env: str | None = None, reward: str = "sparse", data_fraction: float = 1.0,
+                 seed: int = 0) -> OfflineDataset:
+    """Trajectories for a registered dataset name, a local .hdf5 file or a Minari dataset id, with
+    sparse rewards (or the file's own, `reward="dense"`), all of them or a `data_fraction` of them
+    drawn by `seed`.
+
+    `env` names the env of a local D4RL-layout file whose name does not start with its family.
+    """
+    if reward not in REWARD_MODES:
+        raise DatasetError(f"--reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
+    is_file = name_or_path.endswith((".hdf5", ".h5")) or Path(name_or_path).expanduser().is_file()
+    if not is_file and name_or_path.lower().removesuffix("-v2") not in DATASETS and MINARI_ID.fullmatch(name_or_path):
+        return load_minari(name_or_path, reward).subsample(data_fraction, seed)
+    looks_like_path = is_file or os.sep in name_or_path
+    if looks_like_path:
+        path = Path(name_or_path).expanduser()
+        if not path.is_file():
+            raise DatasetError(f"no such file: {path}")
+        name = path.stem
+    else:
+        name = canonical_name(name_or_path)
+        path = fetch(name)
+    layout = detect_layout(path)
+    data = load_d4rl(path, name, env, reward) if layout == "d4rl" else load_robomimic(path, name, reward)
+    return data.subsample(data_fraction, seed)
+
+
+def minari_root() -> Path:
+    return Path(os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")).expanduser()
+
+
+def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
+    """A Minari dataset by id, from minari's local root, downloaded through minari if missing: each
+    episode's T+1 observations become T rows and their next observations, terminations its
+    terminals, and its rewards are sparsified as D4RL's (or kept, dense)."""
+    import minari
+
+    try:  # minari's remote (huggingface_hub): its retry warnings would bury the one-line error
+        from huggingface_hub.utils import logging as hub_logging
+
+        hub_level = hub_logging.get_verbosity()
+        hub_logging.set_verbosity_error()
+    except ImportError:
+        hub_logging = None
+    try:
+        ds = minari.load_dataset(dataset_id, download=True)
+    except Exception as err:  # not local, and the remote unreachable or without it
+        reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise DatasetError(f"Minari dataset {dataset_id} is not in {minari_root()} and could not be downloaded ({reason}); "
+                           f"run `minari download {dataset_id}` on a machine with internet and copy it there") from None
+    finally:
+        if hub_logging is not None:
+            hub_logging.set_verbosity(hub_level)
+    parts = {k: [] for k in ("obs", "next_obs", "actions", "rewards", "terminals")}
+    for episode in ds.iterate_episodes():
+        obs = np.asarray(episode.observations, dtype=np.float32)
+        if obs.ndim != 2:
+            raise DatasetError(f"{dataset_id}: observations are not flat vectors (a dict or image space); not supported")
+        parts["obs"].append(obs[:-1])
+        parts["next_obs"].append(obs[1:])
+        parts["actions"].append(np.asarray(episode.actions, dtype=np.float32))
+        parts["rewards"].append(np.asarray(episode.rewards, dtype=np.float64))
+        parts["terminals"].append(np.asarray(episode.terminations, dtype=bool))
+    lengths = np.array([len(a) for a in parts["actions"]], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    arrays = {k: np.concatenate(v) for k, v in parts.items()}
+    _check_finite(Path(dataset_id), observations=arrays["obs"], actions=arrays["actions"], rewards=arrays["rewards"])
+    sparse = sparsify(arrays["rewards"], starts, lengths)
+    eval_env = ds.recover_environment(eval_env=True)  # what the scripts evaluate in; its id names the task
+    env_id = eval_env.spec.id
+    eval_env.close()
+    metadata = ds.storage.metadata
+    return OfflineDataset(
+        name=dataset_id.replace("/", "_"), benchmark="minari", env_id=env_id,
+        observations=arrays["obs"], actions=arrays["actions"], next_observations=arrays["next_obs"],
+        rewards=sparse if reward == "sparse" else arrays["rewards"], terminals=arrays["terminals"],
+        traj_starts=starts, traj_lengths=lengths, traj_returns=sparse[starts + lengths - 1].copy(), reward=reward,
+        env_args={"dataset_id": dataset_id, "ref_min_score": metadata.get("ref_min_score"),
+                  "ref_max_score": metadata.get("ref_max_score")},
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation envs
+# ---------------------------------------------------------------------------------------------
+
+
+def make_eval_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray | None = None,
+                  render: bool = False) -> gym.Env:
+    """One evaluation env of a dataset; given (some of) the data's observations, it is checked against
+    them; with `render`, `env.render()` returns a VIDEO_SIZE x VIDEO_SIZE RGB frame."""
+    obs_dim = None if observations is None else observations.shape[1]
+    if benchmark == "d4rl":
+        return make_d4rl_env(env_id, obs_dim, render)
+    if benchmark == "minari":
+        return make_minari_env(env_args, obs_dim, render)
+    return make_robomimic_env(env_args, observations, render)
+
+
+def _make_batch_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray,
+                    capture_video: bool, index: int) -> gym.Env:
+    """Env `index` of an evaluation batch: the first is checked against `observations`, and records
+    its episodes if `capture_video` (after one test frame, so a missing renderer fails before training)."""
+    if index > 0 or not capture_video:
+        return make_eval_env(benchmark, env_id, env_args, observations if index == 0 else None)
+    failure, unraisable_hook = None, sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None  # a half-made GL viewer's __del__ would print a traceback
+    try:
+        try:
+            env = make_eval_env(benchmark, env_id, env_args, observations, render=True)
+            env.reset(seed=0)
+            env.render()
+        except DatasetError:
+            raise
+        except Exception as err:  # MuJoCo's GL backend fails at import, at context creation or at the first frame
+            failure, env = f"{type(err).__name__}: {err}", None
+        gc.collect()  # the failed viewer goes now, quietly
+    finally:
+        sys.unraisablehook = unraisable_hook
+    if failure:
+        raise DatasetError(f"--capture-video: {env_id} cannot render offscreen ({failure}); on a headless machine "
+                           "use MUJOCO_GL=egl with EGL installed (Debian: apt-get install libegl1 libgl1)")
+    return EpisodeRecorder(env)
+
+
+VIDEO_SIZE = 256  # pixels a side: software EGL takes ~0.1 s for a 480-pixel MuJoCo frame here
+
+
+class EpisodeRecorder(gym.Wrapper):
+    """Keeps the frames (the reset frame, then one per step) of the first episode that starts after
+    the last `take_frames`, so each evaluation records its first episode; the others play unrecorded."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.frames, self.armed, self.recording = [], True, False
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.recording, self.armed = self.armed, False
+        if self.recording:
+            self.frames = [self.env.render()]
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.recording:
+            self.frames.append(self.env.render())
+            self.recording = not (terminated or truncated)
+        return obs, reward, terminated, truncated, info
+
+    def take_frames(self) -> tuple[list, int]:
+        """(frames, frames per second) of the recorded episode; the next reset records again."""
+        frames, self.frames, self.armed = self.frames, [], True
+        return frames, int(self.env.metadata.get("render_fps") or ROBOSUITE_CONTROL_FREQ)
+
+
+def make_d4rl_env(env_id: str, obs_dim: int | None = None, render: bool = False) -> gym.Env:
+    """gymnasium MuJoCo env (dense reward) with D4RL's 1000-step limit."""
+    # "track": the camera of these MuJoCo models that follows the body (the default one stays put)
+    frames = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE, camera_name="track") if render else {}
+    with warnings.catch_warnings():  # v4 is chosen on purpose (see D4RL_ENV_VERSION)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS, **frames)
+    if obs_dim is not None and env.observation_space.shape[0] != obs_dim:
+        raise DatasetError(
+            f"{env_id} observations have {env.observation_space.shape[0]} dims but the data has {obs_dim}: pass the right --env"
+        )
+    return env
+
+
+def make_minari_env(env_args: dict, obs_dim: int | None = None, render: bool = False) -> gym.Env:
+    """The Minari dataset's own evaluation env (`recover_environment(eval_env=True)`)."""
+    import minari
+
+    frames = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
+    env = minari.load_dataset(env_args["dataset_id"]).recover_environment(eval_env=True, **frames)
+    if obs_dim is not None and env.observation_space.shape != (obs_dim,):
+        raise DatasetError(f"{env_args['dataset_id']}: its eval env's observations are {env.observation_space.shape}, "
+                           f"the data's ({obs_dim},)")
+    return env
+
+
+class RobosuiteEnv(gym.Env):
+    """A robosuite task as a gymnasium env with robomimic's flat low-dim observation.
+
+    Reward is sparse (1 on a success state, else 0), `terminated` when the task succeeds,
+    `truncated` at `horizon` steps, and `info["success"]`.
+    """
+
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, env_args: dict, horizon: int = ROBOMIMIC_HORIZON, render: bool = False):
+        try:
+            import robosuite
+            from robosuite.controllers.composite.composite_controller_factory import (
+                refactor_composite_controller_config,
+            )
+        except ImportError:
+            raise DatasetError("robomimic datasets need robosuite: pip install robosuite==1.5.2") from None
+        kwargs = dict(env_args["env_kwargs"])
+        robots = kwargs["robots"] if isinstance(kwargs["robots"], list) else [kwargs["robots"]]
+        # robomimic files made with robosuite <= 1.4 carry a per-arm controller config
+        kwargs["controller_configs"] = refactor_composite_controller_config(
+            kwargs["controller_configs"], robots[0], ["right"]
+        )
+        # hard_reset stays on (robosuite's default): reloading the model at each reset is slower,
+        # but a soft reset leaks state between episodes, and same seed must mean same episode
+        kwargs.update(
+            has_renderer=False, has_offscreen_renderer=render, use_camera_obs=False,
+            use_object_obs=True, ignore_done=True, reward_shaping=False, horizon=horizon,
+        )
+        for key in ("camera_names", "camera_heights", "camera_widths", "camera_depths", "render_gpu_device_id"):
+            kwargs.pop(key, None)
+        self.env = robosuite.make(env_args["env_name"], **kwargs)
+        self.horizon = horizon
+        self.metadata = {"render_modes": ["rgb_array"], "render_fps": kwargs.get("control_freq", ROBOSUITE_CONTROL_FREQ)}
+        low, high = self.env.action_spec
+        self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32))
+        obs_dim = len(self._flatten(self.env.reset()))
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.t = 0
+
+    @staticmethod
+    def _flatten(obs: dict) -> np.ndarray:
+        keys = [k if k != "object" else "object-state" for k in ROBOMIMIC_OBS_KEYS]
+        return np.concatenate([obs[k] for k in keys]).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            # robosuite draws the initial state from env.rng, which its samplers hold by reference
+            rng = np.random.default_rng(seed)
+            self.env.rng = rng
+            samplers = [getattr(self.env, "placement_initializer", None)]
+            while samplers:
+                sampler = samplers.pop()
+                if sampler is not None:
+                    sampler.rng = rng
+                    samplers += list(getattr(sampler, "samplers", {}).values())
+        self.t = 0
+        return self._flatten(self.env.reset()), {"success": False}
+
+    def render(self):
+        """The front camera (robomimic's `agentview`), VIDEO_SIZE pixels a side."""
+        return self.env.sim.render(camera_name="agentview", width=VIDEO_SIZE, height=VIDEO_SIZE)[::-1].copy()
+
+    def step(self, action):
+        obs, _, _, _ = self.env.step(np.asarray(action, dtype=np.float64))
+        self.t += 1
+        success = bool(self.env._check_success())
+        return self._flatten(obs), float(success), success, self.t >= self.horizon, {"success": success}
+
+
+def _relative_position_layout(eef_pos: np.ndarray, obj: np.ndarray, tol: float = 1e-3) -> set:
+    """Which 3-slices of `object` equal +-(another 3-slice - eef_pos): a fingerprint of the layout.
+
+    robosuite 1.4 and 1.5 order the object observation differently and flip the sign of the
+    object-to-gripper vectors; data from one and an env from the other share dims but not this.
+    """
+    found = set()
+    for i in range(obj.shape[1] - 2):
+        for j in range(obj.shape[1] - 2):
+            if i == j:
+                continue
+            rel = obj[:, j : j + 3] - eef_pos
+            for sign in (1, -1):
+                if np.abs(obj[:, i : i + 3] - sign * rel).max() < tol:
+                    found.add((i, j, sign))
+    return found
+
+
+def make_robomimic_env(env_args: dict, observations: np.ndarray | None = None, render: bool = False) -> RobosuiteEnv:
+    """robosuite env from a robomimic file's env_args; with the data's observations, check it matches."""
+    env = RobosuiteEnv(env_args, render=render)
+    if observations is None:
+        return env
+    if env.observation_space.shape[0] != observations.shape[1]:
+        raise DatasetError(
+            f"robosuite {env_args['env_name']} observations have {env.observation_space.shape[0]} dims, the data "
+            f"{observations.shape[1]}: the file does not match this robosuite version"
+        )
+    rows = [env.reset(seed=0)[0]]
+    for _ in range(5):
+        rows.append(env.step(env.action_space.sample())[0])
+    env_obs, data_obs = np.stack(rows), observations[:: max(1, len(observations) // 500)]
+    if _relative_position_layout(env_obs[:, :3], env_obs[:, 9:]) != _relative_position_layout(data_obs[:, :3], data_obs[:, 9:]):
+        raise DatasetError(
+            f"the 'object' observation of the data is laid out differently from robosuite {env_args['env_name']}'s "
+            "(robosuite 1.4 vs 1.5 data?): use a file made with robosuite 1.5"
+        )
+    return env
+
+
+def default_eval_workers(benchmark: str) -> int:
+    """Evaluation worker processes by default: on robomimic one per CPU this process may use
+    (`os.sched_getaffinity`, so a SLURM task's --cpus-per-task is respected), since a robosuite step
+    costs milliseconds; on D4RL none, since a gymnasium MuJoCo step costs less than sending it to a
+    process and back (README, Speed)."""
+    return len(os.sched_getaffinity(0)) if benchmark == "robomimic" else 0
+
+
+def _reset_envs(envs: list, seeds: list) -> list:
+    return [env.reset(seed=int(seed))[0] for env, seed in zip(envs, seeds)]
+
+
+def _step_envs(envs: list, which: list, actions: np.ndarray) -> list:
+    """Step envs[i] for each i in `which`: (obs, reward, done, success) of each."""
+    out = []
+    for i, action in zip(which, actions):
+        obs, reward, terminated, truncated, info = envs[i].step(action)
+        out.append((obs, reward, terminated or truncated, bool(info.get("success", False))))
+    return out
+
+
+def _take_frames(envs: list) -> tuple[list, int]:
+    """The recorded episode of env 0 of the batch (the only one that records), or none here."""
+    return envs[0].take_frames() if isinstance(envs[0], EpisodeRecorder) else ([], 0)
+
+
+def _close_envs(envs: list) -> None:
+    for env in envs:
+        env.close()
+
+
+_ENV_CALLS = {"reset": _reset_envs, "step": _step_envs, "frames": _take_frames, "close": _close_envs}
+
+
+def _env_worker(conn, make_env: Callable[[int], gym.Env], indices: list) -> None:
+    """Body of a worker process: make envs `indices`, then answer (call, args) until "close"."""
+    signal.signal(signal.SIGUSR1, signal.SIG_IGN)  # a run's stop signal is for its main process, which closes us
+    try:
+        envs = [make_env(i) for i in indices]
+        conn.send(("ok", envs[0].action_space))
+        while True:
+            call, args = conn.recv()
+            conn.send(("ok", _ENV_CALLS[call](envs, *args)))
+            if call == "close":
+                return
+    except BaseException as err:  # the parent raises it, naming the env
+        try:
+            conn.send(("error", err if isinstance(err, DatasetError) else f"{type(err).__name__}: {err}"))
+        except OSError:  # the parent is gone (Ctrl-C reaches every process of the group)
+            pass
+
+
+class BatchedEnvs:
+    """N evaluation envs stepped together; after `reset(seeds)`, env i plays one episode seeded seeds[i].
+
+    An env whose episode has ended is not stepped again: its observation is repeated and its
+    reward is 0, so the caller can act for all envs in one forward pass until `done.all()`.
+    `BatchedEnvs(envs)` steps them in this process; `BatchedEnvs.in_workers` makes and steps them
+    in worker processes, env i in worker i % workers, each worker stepping its envs one after the
+    other while the others do the same. Seeds and actions decide an episode either way.
+    """
+
+    def __init__(self, envs: list[gym.Env]):
+        self.envs, self.num_envs, self.workers = envs, len(envs), []
+        self.action_space = envs[0].action_space
+
+    @classmethod
+    def in_workers(cls, make_env: Callable[[int], gym.Env], num_envs: int, workers: int, name: str) -> "BatchedEnvs":
+        """`num_envs` envs made by `make_env(i)` (picklable) inside `workers` processes, in parallel."""
+        import multiprocessing
+
+        # forkserver: workers fork from a small server process that imported the calling script once;
+        # fork of this process would copy its address space (a robosuite env reserves ~1.6 GB of it),
+        # threads and GPU context, and spawn would import the script, torch and all, into each worker
+        context = multiprocessing.get_context("forkserver")
+        self = cls.__new__(cls)
+        self.envs, self.num_envs, self.name, self.workers = [], num_envs, name, []
+        for w in range(workers):
+            parent_end, child_end = context.Pipe()
+            process = context.Process(target=_env_worker, args=(child_end, make_env, list(range(w, num_envs, workers))),
+                                      daemon=True, name=f"eval-{name}-{w}")
+            process.start()
+            child_end.close()  # so that the worker's death reads as end of file here
+            self.workers.append((parent_end, process))
+        self.action_space = self._gather()[0]
+        return self
+
+    def _gather(self) -> list:
+        """The answer of every worker, in order; a failed or dead worker raises DatasetError naming the env."""
+        answers = []
+        for w, (conn, process) in enumerate(self.workers):
+            while not conn.poll(1.0) and process.is_alive():
+                pass
+            try:
+                status, value = conn.recv()
+            except (EOFError, ConnectionError):
+                process.join(1.0)
+                status, value = "error", f"died (exit code {process.exitcode})"
+            if status == "error":
+                envs = list(range(w, self.num_envs, len(self.workers)))
+                self.close(wait=False)
+                if isinstance(value, DatasetError):
+                    raise value
+                raise DatasetError(f"evaluation worker {w} of {self.name} (envs {envs}) {value}; "
+                                   "--eval-workers 0 steps the envs in this process")
+            answers.append(value)
+        return answers
+
+    def _call(self, call: str, args_per_group: list) -> list:
+        """Run `_ENV_CALLS[call]` on each group of envs (all envs in this process, or each worker's)."""
+        if not self.workers:
+            return [_ENV_CALLS[call](self.envs, *args_per_group[0])]
+        for (conn, _), args in zip(self.workers, args_per_group):
+            conn.send((call, args))
+        return self._gather()
+
+    def reset(self, seeds: list[int]) -> np.ndarray:
+        """Start len(seeds) <= num_envs episodes; returns their first observations (n, obs_dim) float32."""
+        groups = max(1, len(self.workers))
+        n = len(seeds)
+        first_obs = self._call("reset", [(seeds[g::groups],) for g in range(groups)])
+        self.obs = np.zeros((n, len(first_obs[0][0])), dtype=np.float32)
+        for g, obs in enumerate(first_obs):
+            self.obs[g::groups] = obs
+        self.done = np.zeros(n, dtype=bool)
+        self.returns = np.zeros(n)  # the env's own reward: dense on D4RL, success on robomimic
+        self.successes = np.zeros(n, dtype=bool)
+        return self.obs
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step every unfinished env; returns (obs (n, obs_dim), reward (n,), done (n,))."""
+        groups = max(1, len(self.workers))
+        live = np.flatnonzero(~self.done)
+        live_per_group = [live[live % groups == g] for g in range(groups)]
+        results = self._call("step", [(list(rows // groups), actions[rows]) for rows in live_per_group])
+        rewards = np.zeros(len(self.done))
+        for rows, result in zip(live_per_group, results):
+            for i, (obs, reward, done, success) in zip(rows, result):
+                self.obs[i], rewards[i], self.done[i] = obs, reward, done
+                self.successes[i] |= success
+        self.returns += rewards
+        return self.obs, rewards, self.done.copy()
+
+    def save_video(self, path: Path) -> Path | None:
+        """Write env 0's episode recorded since the last call to `path` (.mp4, atomically); None if none."""
+        import imageio
+
+        frames, fps = self._call("frames", [()] * max(1, len(self.workers)))[0]
+        if not frames:
+            return None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+        try:
+            imageio.mimwrite(tmp, frames, fps=fps, macro_block_size=1)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+        return path
+
+    def close(self, wait: bool = True) -> None:
+        if not self.workers:
+            return _close_envs(self.envs)
+        for conn, process in self.workers:
+            if wait and process.is_alive():
+                try:
+                    conn.send(("close", ()))
+                    conn.recv()
+                except (EOFError, ConnectionError, BrokenPipeError):
+                    pass
+            process.join(5.0 if wait else 0.0)
+            if process.is_alive():
+                process.kill()
+                process.join()
+        self.workers = []
+
+
+# ---------------------------------------------------------------------------------------------
+# Score
+# ---------------------------------------------------------------------------------------------
+
+
+def normalized_score(env_id: str, returns: np.ndarray) -> np.ndarray:
+    """D4RL normalized score x100 of dense returns: 0 = random policy, 100 = expert."""
+    family = env_id.split("-")[0].lower()
+    _, random_return, expert_return = D4RL_ENVS[family]
+    return 100.0 * (np.asarray(returns, dtype=np.float64) - random_return) / (expert_return - random_return)
