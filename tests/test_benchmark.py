@@ -2,6 +2,7 @@
 
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -241,9 +242,12 @@ def test_the_scripts_run_from_outside_the_checkout_on_a_non_editable_install(tmp
     """README: `python algos/<x>.py` finds `common` once the project is installed, editable or not.
     Here a non-editable copy (pip install --no-deps --target) comes first on the path, and the
     script runs from another folder."""
-    site = tmp_path / "site"
+    site, source = tmp_path / "site", tmp_path / "source"  # built from a copy: a build leaves build/ behind
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md", "common.py"):
+        shutil.copy(ROOT / name, source / name)
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
-                    str(site), str(ROOT)], check=True, capture_output=True, timeout=300)
+                    str(site), str(source)], check=True, capture_output=True, timeout=300)
     env = {**os.environ, "PYTHONPATH": str(site)}
     where = subprocess.run([sys.executable, "-c", "import common; print(common.__file__)"], cwd=tmp_path, env=env,
                            capture_output=True, text=True, check=True).stdout.strip()
