@@ -26,7 +26,7 @@ SWEEP = {
     ("bc", "walker2d-medium"): [20, 22, 24, 26, 28],
     ("fbc", "lift_mg_like"): [0.7] * 5,
 }
-REPS = 500
+REPS = 200
 
 
 def make_sweep(root):
