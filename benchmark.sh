@@ -171,8 +171,9 @@ for algo in "${ALGO_LIST[@]}"; do
 done
 for seed in "${SEED_LIST[@]}"; do [[ "$seed" =~ ^[0-9]+$ ]] || die "seeds must be integers, got '$seed'"; done
 
-is_minari() {  # a Minari dataset id (mujoco/hopper/medium-v0), not a file
-    [[ "$1" != *.hdf5 && "$1" != *.h5 && ! -f "$1" && " $REGISTERED " != *" ${1%-v2} "* && "$1" =~ ^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*-v[0-9]+$ ]]
+is_minari() {  # a Minari dataset id with its namespace (mujoco/hopper/medium-v0), not a file (common.py's rule)
+    local lower="${1,,}"
+    [[ "$1" != *.hdf5 && "$1" != *.h5 && ! -f "$1" && " $REGISTERED " != *" ${lower%-v2} "* && "$1" =~ ^[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)+-v[0-9]+$ ]]
 }
 
 dataset_name() {  # what the scripts name a dataset: a file's stem, the registered name, or a Minari id with _ for /

@@ -62,7 +62,9 @@ ROBOSUITE_CONTROL_FREQ = 20  # robosuite's default actions per second
 DATASETS = tuple(f"{env}-{split}" for env in D4RL_ENVS for split in D4RL_SPLITS) + tuple(ROBOMIMIC_SETS)
 
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
-MINARI_ID = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*-v[0-9]+")  # mujoco/hopper/medium-v0, my-set-v1
+# a Minari dataset id with its namespace (mujoco/hopper/medium-v0): one without ("hopper-medium-v0")
+# is more likely a mistyped D4RL name, which gets the list of names
+MINARI_ID = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)+-v[0-9]+")
 REWARD_MODES = ("sparse", "dense")  # the paper's sparse(ified) rewards, or the file's own per-step ones
 
 
@@ -107,7 +109,8 @@ def canonical_name(name: str) -> str:
     base = name.lower().removesuffix("-v2")
     if base not in DATASETS:
         raise DatasetError(
-            f"unknown dataset {name!r}: use one of {', '.join(DATASETS)}, or a path to an .hdf5 file"
+            f"unknown dataset {name!r}: use one of {', '.join(DATASETS)}, a path to an .hdf5 file, "
+            "or a Minari dataset id (namespace/name-vN)"
         )
     return base
 

@@ -99,7 +99,7 @@ class Run:
         return self.summary is not None
 
 
-MINARI_ID = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*-v[0-9]+")  # as common.py recognizes one
+MINARI_ID = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)+-v[0-9]+")  # as common.py recognizes one
 
 
 def is_minari(arg: str) -> bool:

@@ -761,7 +761,7 @@ def test_a_dead_eval_worker_is_a_clear_error(d4rl_file):
 def test_an_error_in_an_eval_worker_names_it(d4rl_file):
     import functools
 
-    make_env = functools.partial(common._make_batch_env, "d4rl", "NoSuchEnv-v0", None, np.zeros((1, 11)))
+    make_env = functools.partial(common._make_batch_env, "d4rl", "NoSuchEnv-v0", None, np.zeros((1, 11)), False)
     with pytest.raises(DatasetError) as excinfo:
         common.BatchedEnvs.in_workers(make_env, 3, 2, "NoSuchEnv-v0")
     assert one_line(excinfo).startswith("evaluation worker 0 of NoSuchEnv-v0 (envs [0, 2]) NameNotFound: ")
