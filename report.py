@@ -742,6 +742,10 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             md.append(line)
         md.append("")
         bootstrapped = [a for a, sc in per_algo.items() if len(sc.runs) >= 2]
+        budgets = {a: sorted({b for row in sc.runs for r in row if (b := run_budget(r)) is not None})
+                   for a, sc in per_algo.items()}
+        budgets = {a: b for a, b in budgets.items() if b}
+        cost_only = budget_line(budgets)[1] if len({tuple(b) for b in budgets.values()}) > 1 else set()
 
         for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
             matrices = {a: sc.matrix(metric, scale) for a, sc in per_algo.items()}
@@ -777,7 +781,12 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                     ci = np.ravel(poi_cis[key]) if key in poi_cis else None
                     md.append(f"| {key.replace(',', ' vs ')} | {pair_datasets[key]} | {estimate(float(np.squeeze(point)), ci)} |")
                     if key == "FBC,DT":
-                        sentences.append(improvement_sentence("fbc", "dt", float(np.squeeze(point)), ci, title, heading, pair_datasets[key]))
+                        sentence = improvement_sentence("fbc", "dt", float(np.squeeze(point)), ci, title, heading, pair_datasets[key])
+                        if cost_only & {"fbc", "dt"}:  # the table's budget line, in the one sentence a reader quotes
+                            sentence += (f" But {' and '.join(sorted(a.upper() for a in cost_only & {'fbc', 'dt'}))} "
+                                         "trained on a cost-only budget (under a tenth of the largest), so this compares "
+                                         "budgets, not methods.")
+                        sentences.append(sentence)
                 md.append("")
             md += [f"- {n}" for n in notes] + ([""] if notes else [])
             md += sentences + ([""] if sentences else [])

@@ -250,6 +250,7 @@ def test_unequal_budgets_get_a_budget_line_and_cost_only_marks(tmp_path):
     assert "| Dataset | BC | DT (cost only) | FBC |" in table
     assert ("BC 2,000 steps × batch 100 = 200,000 samples; DT 50 steps × batch 512 × K 20 = 512,000 samples; "
             "FBC 2,000 steps × batch 100 = 200,000 samples") in table
+    assert "But DT trained on a cost-only budget (under a tenth of the largest), so this compares budgets" in md
 
 
 def test_equal_budgets_print_nothing_extra(tmp_path):
