@@ -872,7 +872,7 @@ def ablation_section(paper_runs, ablation_runs, algos) -> list[str]:
             cells.setdefault(key, [])
             if r.finished:
                 cells[key].append(float(r.summary["final_score"]))
-        columns = sorted({(a, v) for _, a, v in cells}, key=lambda c: (algos.index(c[0]) if c[0] in algos else 99, str(c[1])))
+        columns = sorted({(a, v) for _, a, v in cells}, key=lambda c: (algos.index(c[0]) if c[0] in algos else 99, c[1]))
         rows = sorted({row for row, _, _ in cells})
         mean = {k: float(np.mean(v)) for k, v in cells.items() if v}
         md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n).", "",
