@@ -4,6 +4,7 @@ ends with exactly the numbers of an uninterrupted run."""
 
 import csv
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -54,7 +55,9 @@ def test_a_stop_signal_keeps_the_last_epoch_and_resume_ends_as_uninterrupted(alg
     resumed = subprocess.run(cmd + ["--run-dir", str(run), "--resume"], capture_output=True, text=True, env=env,
                              timeout=300)
     assert resumed.returncode == 0, resumed.stderr
-    assert "resuming" in resumed.stdout and (run / "summary.json").exists()
+    # it continued (not restarted, which the seeding would hide): from the epoch its checkpoint holds
+    continued_after = re.search(r"resuming \S+ after epoch (\d+)", resumed.stdout)
+    assert continued_after and int(continued_after.group(1)) >= 1 and (run / "summary.json").exists()
     reference = tmp_path / "uninterrupted"
     subprocess.run(cmd + ["--run-dir", str(reference)], check=True, capture_output=True, env=env, timeout=300)
     assert evals_without_time(run) == evals_without_time(reference)
