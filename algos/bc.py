@@ -166,7 +166,8 @@ def main(args: Args):
     data = common.load_dataset(args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction,
                                seed=args.seed)
     algo = Path(__file__).stem
-    variant = (f"__{args.reward}" if args.reward != "sparse" else "") + (f"__frac{args.data_fraction:g}" if args.data_fraction < 1 else "")
+    variant = ((f"__{args.reward}" if args.reward != "sparse" else "")
+               + (f"__frac{args.data_fraction:g}" if args.data_fraction < 1 else ""))
     run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # sparse and dense never share one
     checkpoint_path = run_dir / "checkpoint.pt"
     if (run_dir / "summary.json").exists() and args.resume:
