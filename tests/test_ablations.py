@@ -13,7 +13,7 @@ import common
 import dt
 import fbc
 from test_bc import tiny
-from test_dt import make_model, random_inputs, read_evals, weights
+from test_dt import make_model, random_inputs, read_evals, tiny_args, weights
 
 
 def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, robomimic_file):
@@ -76,8 +76,6 @@ def test_without_return_conditioning_the_returns_to_go_change_nothing():
 
 
 def test_dt_trains_and_evaluates_without_return_conditioning(d4rl_file, tmp_path):
-    from test_dt import tiny_args
-
     dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", condition_on_return=False))
     assert not any("embed_return" in k for k in weights(tmp_path / "run"))
     assert json.loads((tmp_path / "run" / "config.json").read_text())["condition_on_return"] is False
@@ -100,7 +98,7 @@ def test_a_data_fraction_keeps_whole_trajectories_the_same_for_every_algorithm(d
     assert not np.array_equal(other.traj_returns, half.traj_returns)
     # the same draw in two scripts at the same seed
     bc_summary = bc.main(tiny(bc, d4rl_file, tmp_path / "bc", data_fraction=0.5, seed=3, epochs=1))
-    dt_summary = dt.main(__import__("test_dt").tiny_args(dt, d4rl_file, tmp_path / "dt", data_fraction=0.5, seed=3, epochs=1))
+    dt_summary = dt.main(tiny_args(dt, d4rl_file, tmp_path / "dt", data_fraction=0.5, seed=3, epochs=1))
     assert bc_summary["num_transitions"] == dt_summary["num_transitions"] == len(half.observations)
     with pytest.raises(common.DatasetError, match=r"--data-fraction must be in \(0, 1\]"):
         common.load_dataset(str(d4rl_file), data_fraction=1.5)

@@ -1,7 +1,6 @@
 """Minari datasets: a small one made here from real Hopper-v5 episodes (no network), loaded like a
 D4RL name, sparsified, scored by its reference scores, and trained on by bc, fbc and dt end to end."""
 
-import json
 import os
 import subprocess
 import sys

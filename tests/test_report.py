@@ -24,8 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import report  # noqa: E402
 
-PARAMS = {"bc": 270_000, "fbc": 270_000, "dt": 540_000}  # DT 2x FBC's parameters
-STEPS_PER_S = {"bc": 300.0, "fbc": 300.0, "dt": 100.0}  # DT 3x FBC's time per step
+PARAMS = {"bc": 270_000, "fbc": 270_000, "dt": 540_000, "fdt": 540_000, "cql": 400_000}  # DT 2x FBC's parameters
+STEPS_PER_S = {"bc": 300.0, "fbc": 300.0, "dt": 100.0, "fdt": 100.0, "cql": 50.0}  # DT 3x FBC's time per step
 
 
 def make_run(root, algo, dataset, seed, final, best=None, finished=True, dataset_arg=None, folder=None):

@@ -32,7 +32,6 @@ REPS = 200
 def make_sweep(root):
     for (algo, dataset), finals in SWEEP.items():
         for seed, final in enumerate(finals):
-            report.PAPER_ALGOS  # noqa: B018 (the columns come from the runs)
             make_run(root, algo, dataset, seed, float(final),
                      dataset_arg="/data/lift_mg_like.hdf5" if dataset == "lift_mg_like" else None)
     return root
@@ -40,12 +39,6 @@ def make_sweep(root):
 
 @pytest.fixture(scope="module")
 def text(tmp_path_factory):
-    import test_report
-
-    test_report.PARAMS.setdefault("cql", 400_000)
-    test_report.PARAMS.setdefault("fdt", 540_000)
-    test_report.STEPS_PER_S.setdefault("cql", 50.0)
-    test_report.STEPS_PER_S.setdefault("fdt", 100.0)
     root = make_sweep(tmp_path_factory.mktemp("runs"))
     out = tmp_path_factory.mktemp("results")
     md = report.main(report.Args(runs=str(root), out=str(out), bootstrap_reps=REPS, curves=False))
@@ -162,11 +155,6 @@ def make_setting_run(root, algo, dataset, seed, final, **setting):
 
 
 def test_ablation_runs_stay_out_of_the_paper_tables_and_get_their_sections(tmp_path):
-    import test_report
-
-    for algo in ("cql", "fdt"):
-        test_report.PARAMS.setdefault(algo, 540_000)
-        test_report.STEPS_PER_S.setdefault(algo, 100.0)
     root = tmp_path / "runs"
     for seed in (0, 1):
         make_run(root, "fbc", "hopper-medium", seed, 60.0)  # the paper's setting

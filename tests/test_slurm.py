@@ -6,7 +6,6 @@ folder that is removed at the end. The batch script's task index -> run mapping 
 a cluster, so it runs everywhere.
 """
 
-import csv
 import os
 import shlex
 import shutil
@@ -18,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from test_benchmark import ROOT, SCRIPT, bench
+from fixtures import numbers, read_evals
+from test_benchmark import ROOT, bench
 
 # Long enough to be caught mid-run (a checkpoint every epoch), short enough for CI
 BUDGET = ["--epochs", "6", "--steps-per-epoch", "150", "--eval-every", "1", "--eval-episodes", "1",
@@ -165,9 +165,6 @@ def send_usr1(slurm, task):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def evals_without_time(run):
-    rows = list(csv.DictReader(open(run / "evals.csv")))
-    return [{k: v for k, v in row.items() if k != "wall_s"} for row in rows]
 
 
 def stop_mid_run_and_start_again(slurm, run, stop):
@@ -219,7 +216,7 @@ def test_sweep_on_slurm_survives_requeues_and_submits_only_the_unfinished(tmp_pa
         subprocess.run([sys.executable, str(ROOT / "algos" / f"{algo}.py"), "--dataset", str(d4rl_file), "--seed", "0",
                         "--run-dir", str(reference), *BUDGET], check=True, capture_output=True, timeout=300,
                        env={**os.environ, "OMP_NUM_THREADS": "1"})  # the task's threads: 1 CPU per task
-        assert evals_without_time(run) == evals_without_time(reference)
+        assert numbers(read_evals(run)) == numbers(read_evals(reference))
     assert "=== requeued" in (usr1_run / "log.txt").read_text()
 
     # 3. the same sweep again: nothing to submit

@@ -2,7 +2,6 @@
 preemption), exits 75 with its last epoch's checkpoint and nothing half-written, and --resume then
 ends with exactly the numbers of an uninterrupted run."""
 
-import csv
 import os
 import re
 import signal
@@ -12,6 +11,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from fixtures import numbers, read_evals
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {  # about a second an epoch here, so a signal lands mid-run
@@ -25,8 +26,6 @@ STOP_SIGNAL = {"bc": signal.SIGUSR1, "fbc": signal.SIGTERM, "cql": signal.SIGUSR
                "fdt": signal.SIGUSR1}
 
 
-def evals_without_time(run):
-    return [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(open(run / "evals.csv"))]
 
 
 @pytest.mark.parametrize("algo", list(SMALL))
@@ -60,4 +59,4 @@ def test_a_stop_signal_keeps_the_last_epoch_and_resume_ends_as_uninterrupted(alg
     assert continued_after and int(continued_after.group(1)) >= 1 and (run / "summary.json").exists()
     reference = tmp_path / "uninterrupted"
     subprocess.run(cmd + ["--run-dir", str(reference)], check=True, capture_output=True, env=env, timeout=300)
-    assert evals_without_time(run) == evals_without_time(reference)
+    assert numbers(read_evals(run)) == numbers(read_evals(reference))
