@@ -439,6 +439,8 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
     _check_finite(path, observations=obs, actions=actions, next_observations=next_obs,
                   rewards=np.concatenate(parts["rewards"]))
     successes = np.array([(r >= 1 - 1e-4).any() for r in parts["rewards"]])  # robosuite scales success to 1.0
+    # the evaluation env pays what the training rewards are: success only, or robosuite's shaped reward
+    env_args["env_kwargs"]["reward_shaping"] = reward == "dense"
     rewards = (sparse_success_rewards(successes, starts, lengths, len(obs)) if reward == "sparse"
                else np.concatenate(parts["rewards"]).astype(np.float64))
     return OfflineDataset(
@@ -634,8 +636,9 @@ def make_minari_env(env_args: dict, obs_dim: int | None = None, render: bool = F
 class RobosuiteEnv(gym.Env):
     """A robosuite task as a gymnasium env with robomimic's flat low-dim observation.
 
-    Reward is sparse (1 on a success state, else 0), `terminated` when the task succeeds,
-    `truncated` at `horizon` steps, and `info["success"]`.
+    Reward is sparse (1 on a success state, else 0), or robosuite's shaped per-step reward when
+    `env_args` asks for `reward_shaping` (the dense files, --reward dense); `terminated` when the
+    task succeeds, `truncated` at `horizon` steps, and `info["success"]`.
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -656,9 +659,10 @@ class RobosuiteEnv(gym.Env):
         )
         # hard_reset stays on (robosuite's default): reloading the model at each reset is slower,
         # but a soft reset leaks state between episodes, and same seed must mean same episode
+        self.dense = bool(kwargs.get("reward_shaping", False))
         kwargs.update(
             has_renderer=False, has_offscreen_renderer=render, use_camera_obs=False,
-            use_object_obs=True, ignore_done=True, reward_shaping=False, horizon=horizon,
+            use_object_obs=True, ignore_done=True, reward_shaping=self.dense, horizon=horizon,
         )
         for key in ("camera_names", "camera_heights", "camera_widths", "camera_depths", "render_gpu_device_id"):
             kwargs.pop(key, None)
@@ -696,10 +700,11 @@ class RobosuiteEnv(gym.Env):
         return self.env.sim.render(camera_name="agentview", width=VIDEO_SIZE, height=VIDEO_SIZE)[::-1].copy()
 
     def step(self, action):
-        obs, _, _, _ = self.env.step(np.asarray(action, dtype=np.float64))
+        obs, reward, _, _ = self.env.step(np.asarray(action, dtype=np.float64))
         self.t += 1
         success = bool(self.env._check_success())
-        return self._flatten(obs), float(success), success, self.t >= self.horizon, {"success": success}
+        reward = float(reward) if self.dense else float(success)
+        return self._flatten(obs), reward, success, self.t >= self.horizon, {"success": success}
 
 
 def _relative_position_layout(eef_pos: np.ndarray, obj: np.ndarray, tol: float = 1e-3) -> set:
@@ -867,7 +872,7 @@ class BatchedEnvs:
         for g, obs in enumerate(first_obs):
             self.obs[g::groups] = obs
         self.done = np.zeros(n, dtype=bool)
-        self.returns = np.zeros(n)  # the env's own reward: dense on D4RL, success on robomimic
+        self.returns = np.zeros(n)  # the env's own reward: dense on D4RL, success (or shaped, --reward dense) on robomimic
         self.successes = np.zeros(n, dtype=bool)
         return self.obs
 

@@ -76,10 +76,11 @@ class Args:
     """rows of the learned timestep embedding; a timestep past the training data's longest trajectory
     (or past this) reads the row of that trajectory's last timestep"""
     rtg_scale: Optional[float] = None
-    """returns-to-go are divided by this (default: 1000 on D4RL, 1 on robomimic)"""
+    """returns-to-go are divided by this (default: 1000 on D4RL, 1 on robomimic; robomimic
+    --reward dense: the default target, so returns-to-go lie in [0, 1] there too)"""
     target_return: Optional[tuple[float, ...]] = None
     """evaluation target return(s), unscaled (default: HalfCheetah 6000, Hopper 3600, Walker2d 5000,
-    robomimic 1). With several, each is evaluated on the same episodes and logged as score@<target>;
+    robomimic 1; robomimic --reward dense: the best trajectory return in the data). With several, each is evaluated on the same episodes and logged as score@<target>;
     the `score` column (and best/final score) is the first target's"""
     normalize_states: bool = True
     """standardize states with the dataset mean/std (robomimic too: far closer to the paper's DT than raw states, README)"""
@@ -338,11 +339,17 @@ def main(args: Args):
         sys.exit(f"error: {run_dir} holds a run already: pass --resume to continue it, or delete the folder")
     d4rl = data.benchmark != "robomimic"  # D4RL, or a Minari dataset of the same locomotion tasks
     K = args.context_len or (20 if d4rl else 1)
-    rtg_scale = args.rtg_scale or (1000.0 if d4rl else 1.0)
     family = data.env_id.split("-")[0]
     if d4rl and not args.target_return and family not in D4RL_TARGET_RETURNS:
         raise common.DatasetError(f"no default target return for {data.env_id}: pass --target-return")
-    targets = list(args.target_return or [D4RL_TARGET_RETURNS[family] if d4rl else ROBOMIMIC_TARGET_RETURN])
+    if d4rl:
+        default_target = D4RL_TARGET_RETURNS[family]
+    elif data.reward == "dense":  # shaped robomimic rewards: no published target, so the best demo's return
+        default_target = float(np.add.reduceat(data.rewards, data.traj_starts).max())
+    else:
+        default_target = ROBOMIMIC_TARGET_RETURN
+    rtg_scale = args.rtg_scale or (1000.0 if d4rl else max(default_target, 1.0))
+    targets = list(args.target_return or [default_target])
     obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
     obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
     print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")

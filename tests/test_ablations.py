@@ -2,7 +2,9 @@
 and training on a fraction of the trajectories."""
 
 import json
+from types import SimpleNamespace
 
+import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
@@ -12,8 +14,9 @@ import bc
 import common
 import dt
 import fbc
+from fixtures import lift_env_args
 from test_bc import tiny
-from test_dt import make_model, random_inputs, read_evals, tiny_args, weights
+from test_dt import RecordInputs, make_model, random_inputs, read_evals, tiny_args, weights
 
 
 def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, robomimic_file):
@@ -32,6 +35,38 @@ def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, ro
     np.testing.assert_array_equal(robo_dense.traj_returns, common.load_dataset(str(robomimic_file)).traj_returns)
     with pytest.raises(common.DatasetError, match="--reward must be one of sparse, dense"):
         common.load_dataset(str(d4rl_file), reward="shaped")
+
+
+class RecordRewards(gym.Wrapper):
+    def __init__(self, env):
+        super().__init__(env)
+        self.rewards = []
+
+    def step(self, action):
+        result = self.env.step(action)
+        self.rewards.append(result[1])
+        return result
+
+
+@pytest.mark.parametrize("reward", ["sparse", "dense"])
+def test_robosuite_pays_the_reward_mode_and_dts_target_drops_by_it(robomimic_file, reward):
+    """The real Lift env of a robomimic set pays what the training rewards were (success only, or
+    robosuite's shaped reward for --reward dense), and DT's target drops by each reward it pays."""
+    data = common.load_dataset(str(robomimic_file), reward=reward)
+    env = data.make_env(check=False)
+    assert env.dense == (reward == "dense")
+    env = RecordRewards(common.RobosuiteEnv(data.env_args, horizon=12))
+    model = RecordInputs()
+    returns, _ = dt.evaluate(model, common.BatchedEnvs([env]), data, 1, 0, target_return=5.0, rtg_scale=2.0,
+                             context_len=1, device=torch.device("cpu"))
+    rewards = np.array(env.rewards)
+    assert len(rewards) == 12 and returns[0] == pytest.approx(rewards.sum())
+    if reward == "dense":  # the shaped reward (reaching the cube) pays every step, below success's 1
+        assert (rewards > 0).all() and (rewards < 1).all()
+    else:  # still arms: no success, nothing paid
+        assert (rewards == 0).all()
+    targets = np.array([rtg[0, -1].item() for rtg, _, _ in model.seen])
+    np.testing.assert_allclose(targets, 2.5 - np.concatenate([[0], np.cumsum(rewards[:-1])]) / 2.0, rtol=1e-6)
 
 
 def test_dense_robomimic_sets_are_registered_beside_the_sparse_ones(tmp_path, monkeypatch):
@@ -102,3 +137,15 @@ def test_a_data_fraction_keeps_whole_trajectories_the_same_for_every_algorithm(d
     assert bc_summary["num_transitions"] == dt_summary["num_transitions"] == len(half.observations)
     with pytest.raises(common.DatasetError, match=r"--data-fraction must be in \(0, 1\]"):
         common.load_dataset(str(d4rl_file), data_fraction=1.5)
+
+
+def test_dense_robomimic_dt_targets_the_best_demo_return(robomimic_file, tmp_path):
+    """Shaped robomimic returns have no published target: DT aims at the data's best trajectory
+    return, which also scales the returns-to-go into [0, 1]."""
+    data = common.load_dataset(str(robomimic_file), reward="dense")
+    best = max(data.rewards[s:s + n].sum() for s, n in zip(data.traj_starts, data.traj_lengths))
+    assert best > 1  # more than a success's 1: the test can tell the two defaults apart
+    summary = dt.main(tiny_args(dt, robomimic_file, tmp_path / "run", reward="dense", epochs=1,
+                                eval_episodes=1, final_eval_episodes=1, eval_envs=1))
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert summary["target_return"] == [best] and config["rtg_scale"] == best
