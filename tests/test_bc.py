@@ -133,10 +133,11 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
 
 
-def test_resume_after_kill_equals_uninterrupted(d4rl_file, tmp_path):
+@pytest.mark.parametrize("name", ["bc", "fbc"])
+def test_resume_after_kill_equals_uninterrupted(name, d4rl_file, tmp_path):
     common_args = ["--dataset", str(d4rl_file), "--device", "cpu", "--epochs", "6", "--steps-per-epoch", "60",
                    "--eval-every", "1", "--eval-episodes", "2", "--final-eval-episodes", "2", "--eval-envs", "2"]
-    script = [sys.executable, str(ROOT / "algos" / "bc.py")]
+    script = [sys.executable, str(ROOT / "algos" / f"{name}.py")]
     subprocess.run(script + common_args + ["--run-dir", str(tmp_path / "full")], check=True, capture_output=True)
 
     run = tmp_path / "killed"

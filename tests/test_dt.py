@@ -337,23 +337,36 @@ def test_bf16_and_several_targets(d4rl_file, tmp_path):
     assert summary["precision"] == "bf16"
 
 
+def short_run(module, d4rl_file, run_dir):
+    return tiny_args(module, d4rl_file, run_dir, epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1,
+                     final_eval_episodes=1)
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(d4rl_file, tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("dt") / "run"
-    dt.main(tiny_args(dt, d4rl_file, run_dir, epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1, final_eval_episodes=1))
+    """The run folder of an uninterrupted short run of dt or fdt, made once per module."""
+    runs = {}
+
+    def run_dir(module):
+        if module not in runs:
+            runs[module] = tmp_path_factory.mktemp(module.__name__) / "run"
+            module.main(short_run(module, d4rl_file, runs[module]))
+        return runs[module]
+
     return run_dir
 
 
 def test_same_seed_same_run(uninterrupted, d4rl_file, tmp_path):
-    dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1, final_eval_episodes=1))
-    assert read_evals(tmp_path / "run") == read_evals(uninterrupted)
-    for key, value in weights(uninterrupted).items():
+    dt.main(short_run(dt, d4rl_file, tmp_path / "run"))
+    assert read_evals(tmp_path / "run") == read_evals(uninterrupted(dt))
+    for key, value in weights(uninterrupted(dt)).items():
         assert torch.equal(weights(tmp_path / "run")[key], value), key
 
 
-def test_resume_equals_uninterrupted(uninterrupted, d4rl_file, tmp_path, monkeypatch, capsys):
-    args = tiny_args(dt, d4rl_file, tmp_path / "run", epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1, final_eval_episodes=1)
-    save_atomic = dt.save_atomic
+@pytest.mark.parametrize("module", [dt, fdt], ids=["dt", "fdt"])
+def test_resume_equals_uninterrupted(module, uninterrupted, d4rl_file, tmp_path, monkeypatch, capsys):
+    args = short_run(module, d4rl_file, tmp_path / "run")
+    save_atomic = module.save_atomic
 
     class Killed(Exception):
         pass
@@ -363,22 +376,22 @@ def test_resume_equals_uninterrupted(uninterrupted, d4rl_file, tmp_path, monkeyp
         if path.name == "checkpoint.pt":
             raise Killed
 
-    monkeypatch.setattr(dt, "save_atomic", save_then_die)
+    monkeypatch.setattr(module, "save_atomic", save_then_die)
     with pytest.raises(Killed):
-        dt.main(args)
+        module.main(args)
     assert len(read_evals(tmp_path / "run")) == 1
     wall_before_kill = open(tmp_path / "run" / "evals.csv").read().splitlines()[1].split(",")[2]
-    monkeypatch.setattr(dt, "save_atomic", save_atomic)
+    monkeypatch.setattr(module, "save_atomic", save_atomic)
     with pytest.raises(SystemExit, match="--resume"):
-        dt.main(args)
+        module.main(args)
     args.resume = True
     capsys.readouterr()
-    dt.main(args)
+    module.main(args)
     # it continued after epoch 1 (a restart would give the same seeded numbers), keeping epoch 1's row as written
     assert f"resuming {tmp_path / 'run'} after epoch 1" in capsys.readouterr().out
     assert open(tmp_path / "run" / "evals.csv").read().splitlines()[1].split(",")[2] == wall_before_kill
-    assert read_evals(tmp_path / "run") == read_evals(uninterrupted)
-    for key, value in weights(uninterrupted).items():
+    assert read_evals(tmp_path / "run") == read_evals(uninterrupted(module))
+    for key, value in weights(uninterrupted(module)).items():
         assert torch.equal(weights(tmp_path / "run")[key], value), key
 
 
