@@ -17,8 +17,22 @@ import h5py
 import numpy as np
 
 # datasets made in the real simulators, kept beside the checkout (never committed); tests using
-# them are skipped where the folder is absent
+# them are skipped where the folder is absent (see `shared_dataset`)
 SHARED_DATASETS = Path(os.environ.get("SHARED_DATASETS", Path(__file__).resolve().parents[2] / "shared" / "datasets"))
+
+
+def shared_dataset(stem: str) -> Path:
+    """SHARED_DATASETS/<stem>.hdf5, or skip the test where it is absent. Under CI=true a missing file
+    fails instead wherever the folder holding SHARED_DATASETS exists, so renaming the datasets (or
+    one file) cannot turn CI green; a machine with no shared folder at all still skips."""
+    import pytest
+
+    path = SHARED_DATASETS / f"{stem}.hdf5"
+    if path.exists():
+        return path
+    if os.environ.get("CI", "").lower() == "true" and SHARED_DATASETS.parent.exists():
+        pytest.fail(f"{path} is missing, but {SHARED_DATASETS.parent} exists: was the dataset renamed?")
+    pytest.skip(f"{path} is absent")
 
 # env_args of SHARED_DATASETS/lift_mg_like.hdf5 (robosuite 1.5.2, Panda, OSC_POSE composite
 # controller, 20 Hz), copied verbatim so the fixtures do not need the shared folder;

@@ -25,10 +25,10 @@ import common
 from common import DatasetError
 from fixtures import (
     LIFT_ENV_ARGS_JSON,
-    SHARED_DATASETS,
     d4rl_arrays,
     lift_env_args,
     robomimic_demo,
+    shared_dataset,
     write_d4rl,
     write_robomimic,
 )
@@ -928,19 +928,34 @@ SHARED = {
 }
 
 
+def test_a_missing_shared_dataset_skips_but_fails_under_ci(tmp_path, monkeypatch):
+    import fixtures
+
+    monkeypatch.setattr(fixtures, "SHARED_DATASETS", tmp_path / "shared" / "datasets")
+    (tmp_path / "shared" / "renamed").mkdir(parents=True)
+    monkeypatch.delenv("CI", raising=False)
+    with pytest.raises(pytest.skip.Exception):
+        shared_dataset("lift_mg_like")
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="lift_mg_like.hdf5 is missing.*renamed"):
+        shared_dataset("lift_mg_like")
+    (tmp_path / "shared" / "datasets").mkdir()
+    (tmp_path / "shared" / "datasets" / "lift_mg_like.hdf5").touch()
+    assert shared_dataset("lift_mg_like") == tmp_path / "shared" / "datasets" / "lift_mg_like.hdf5"
+    monkeypatch.setattr(fixtures, "SHARED_DATASETS", tmp_path / "nowhere" / "datasets")
+    with pytest.raises(pytest.skip.Exception):  # no shared folder on this machine at all
+        shared_dataset("lift_mg_like")
+
+
 def test_fixture_env_args_are_the_shared_files():
-    path = SHARED_DATASETS / "lift_mg_like.hdf5"
-    if not path.exists():
-        pytest.skip(f"{path} is absent")
+    path = shared_dataset("lift_mg_like")
     with h5py.File(path) as f:
         assert f["data"].attrs["env_args"] == LIFT_ENV_ARGS_JSON
 
 
 @pytest.mark.parametrize("stem", list(SHARED))
 def test_shared_dataset_loads_and_its_env_steps(stem):
-    path = SHARED_DATASETS / f"{stem}.hdf5"
-    if not path.exists():
-        pytest.skip(f"{path} is absent")
+    path = shared_dataset(stem)
     transitions, trajectories, successes = SHARED[stem]
     ds = common.load_dataset(str(path))
     assert (len(ds.observations), ds.num_trajectories) == (transitions, trajectories)
