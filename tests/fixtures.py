@@ -294,3 +294,37 @@ def training_drift(module, paths, steps=6000, first=1000, **args):
         print(f"  {Path(path).stem:>22}: first {first} steps {start:8.1f} steps/s, all {steps} {whole:8.1f} steps/s "
               f"(whole/first {whole / start:.2f}), vs {Path(paths[0]).stem} {whole / base:.2f}")
     return rates
+
+
+def wandb_records(path) -> list:
+    """The records of a wandb offline `run-<id>.wandb` file (wandb's protobuf `Record`s, in its
+    LevelDB-style log: a 7-byte file header, then 32 KiB blocks of checksummed chunks). wandb's
+    own reader left the Python package with its Go core; the test needs to read what was logged."""
+    import struct
+
+    from wandb.proto import wandb_internal_pb2
+
+    data = Path(path).read_bytes()
+    assert data[:4] == b":W&B", f"{path} is not a wandb log"
+    records, pos, chunks, block = [], 7, b"", 32768
+    while pos + 7 <= len(data):
+        if block - pos % block < 7:  # a block's tail too short for a chunk header is padding
+            pos += block - pos % block
+            continue
+        length, kind = struct.unpack("<HB", data[pos + 4 : pos + 7])
+        chunks += data[pos + 7 : pos + 7 + length]
+        pos += 7 + length
+        if kind in (1, 4):  # a whole record, or the last chunk of one
+            records.append(wandb_internal_pb2.Record.FromString(chunks))
+            chunks = b""
+    return records
+
+
+def wandb_history(path) -> dict:
+    """{step: {key: value}} of what a wandb offline run file logged."""
+    history = {}
+    for record in wandb_records(path):
+        if record.WhichOneof("record_type") == "history":
+            items = {item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in record.history.item}
+            history.setdefault(items.pop("_step"), {}).update(items)
+    return history

@@ -18,6 +18,7 @@ sys.path.insert(0, str(ROOT / "algos"))
 import common  # noqa: E402
 import dt  # noqa: E402
 import fdt  # noqa: E402
+from fixtures import wandb_history  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -437,5 +438,8 @@ def test_track_logs_to_wandb_offline(d4rl_file, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
     dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", epochs=1, track=True))
-    runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
-    assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
+    files = list((tmp_path / "run" / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert len(files) == 1
+    (row,) = read_evals(tmp_path / "run")
+    logged = wandb_history(files[0])[int(row["step"])]
+    assert logged["charts/score"] == float(row["score"]) and logged["charts/return_mean"] == float(row["return_mean"])
