@@ -636,22 +636,22 @@ def benchmark_scores(runs, algo, datasets) -> Optional[Scores]:
 
 
 def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
-    """rliable's P(X > Y) (its `metrics.probability_of_improvement`): the Mann-Whitney U of X over Y
-    / (n_x n_y) per dataset, averaged over datasets, in one scipy call for all datasets. rliable calls
-    scipy once per dataset with the exact p-value, which it discards; that made P(X > Y) 20x slower
-    than everything else in the report. Equal to rliable's (tests/test_report_stats.py)."""
-    import scipy.stats
-
-    u = scipy.stats.mannwhitneyu(scores_x, scores_y, alternative="greater", axis=0, method="asymptotic").statistic
-    return float(np.mean(u / (len(scores_x) * len(scores_y))))
+    """rliable's P(X > Y) (its `metrics.probability_of_improvement`): per dataset, the Mann-Whitney U
+    of X over Y / (n_x n_y), i.e. the fraction of (x, y) run pairs with x > y, ties counting half;
+    averaged over datasets. Counted here in one array operation: rliable's per-dataset scipy calls
+    (with a p-value it discards) cost 2 ms each, 60% of a report at 2000 bootstrap repetitions.
+    Equal to rliable's (tests/test_report_stats.py)."""
+    x, y = scores_x[:, None, :], scores_y[None, :, :]
+    return float(np.mean((x > y).mean((0, 1)) + 0.5 * (x == y).mean((0, 1))))
 
 
 def iqm_per_step(scores: np.ndarray) -> np.ndarray:
     """rliable's `aggregate_iqm` (scipy's 25% trimmed mean of all runs and datasets) at each step of
-    (seeds, datasets, steps) scores, in one call instead of one per step."""
-    import scipy.stats
-
-    return scipy.stats.trim_mean(scores.reshape(-1, scores.shape[-1]), 0.25, axis=0)
+    (seeds, datasets, steps) scores: the mean of the sorted middle, all steps in one sort (scipy's
+    call costs 1 ms of argument checks, thousands of times per report)."""
+    runs = np.sort(scores.reshape(-1, scores.shape[-1]), axis=0)
+    cut = int(0.25 * len(runs))  # scipy's trim_mean cuts int(proportion * n) from each end
+    return runs[cut : len(runs) - cut].mean(0)
 
 
 def performance_profile(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
@@ -719,7 +719,7 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
         plt.close(fig)
         pngs.append(path)
 
-    aggregate = lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x),  # noqa: E731
+    aggregate = lambda x: np.array([iqm_per_step(x[..., None])[0], metrics.aggregate_mean(x),  # noqa: E731
                                     metrics.aggregate_median(x), metrics.aggregate_optimality_gap(x)])
     rows_of, _, _ = assign_rows(runs)
     md, pngs = [], []

@@ -140,8 +140,9 @@ def test_the_vectorized_statistics_equal_rliables():
         y = rng.integers(0, 4, shape_y) / 4
         assert report.probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y))
         assert report.probability_of_improvement(x, x) == 0.5
-    curves = rng.random((5, 9, 11))
-    assert np.allclose(report.iqm_per_step(curves), [metrics.aggregate_iqm(curves[..., t]) for t in range(11)])
+    for shape in ((5, 9, 11), (3, 7, 11), (2, 1, 11)):  # 45, 21, 2 runs: 0.25 n whole or not
+        curves = rng.random(shape)
+        assert np.allclose(report.iqm_per_step(curves), [metrics.aggregate_iqm(curves[..., t]) for t in range(11)])
     scores, taus = rng.random((5, 9)), np.linspace(0, 1, 21)
     assert np.array_equal(report.performance_profile(scores, taus), rly.score_distributions(scores, taus))
 
