@@ -82,8 +82,9 @@ class Args:
     --reward dense: the default target, so returns-to-go lie in [0, 1] there too)"""
     target_return: Optional[tuple[float, ...]] = None
     """evaluation target return(s), unscaled (default: HalfCheetah 6000, Hopper 3600, Walker2d 5000,
-    robomimic 1; robomimic --reward dense: the best trajectory return in the data). With several, each is evaluated on the same episodes and logged as score@<target>;
-    the `score` column (and best/final score) is the first target's"""
+    robomimic 1; robomimic --reward dense: the best trajectory return in the data). With several,
+    each is evaluated on the same episodes and logged as score@<target>; the `score` column (and
+    best/final score) is the first target's"""
     normalize_states: bool = True
     """standardize states with the dataset mean/std (robomimic too: far closer to the paper's DT than raw states, README)"""
     eval_every: int = 10
