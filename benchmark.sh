@@ -70,9 +70,9 @@ REGISTERED=" $(echo $PAPER_DATASETS) lift-mg-dense can-mg-dense "
 # (1/10 of the paper's), evaluated every 2k steps on 10 episodes (20 at the end): 12 runs, 2 at once.
 # Measured on 2 shared cores: 4 min; final score medium-replay BC 18.0 ± 3.6 vs FBC 32.2 ± 3.0,
 # medium-expert BC 81.2 ± 6.2 vs FBC 92.0 ± 0.2 (on Hopper data in the D4RL layout, not D4RL's own files).
-# Left out by default: robomimic (Lift's FBC, states raw, reached only 0.2 success after 15k steps, and each of its
-# 400-step episodes costs ~3 s of robosuite) and DT/FDT/CQL (a DT step, batch 512 x 60 tokens, takes
-# seconds on a CPU). Name them in ALGOS/DATASETS to add them; they get the flags below.
+# Left out by default: robomimic (each of its 400-step episodes costs ~3 s of robosuite) and DT/FDT/CQL
+# (a DT step, batch 512 x 60 tokens, takes seconds on a CPU). Name them in ALGOS/DATASETS to add them;
+# they get the flags below.
 QUICK_ALGOS="bc fbc"
 QUICK_DATASETS="hopper-medium-replay hopper-medium-expert"
 QUICK_SEEDS="0 1 2"
