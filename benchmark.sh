@@ -21,8 +21,10 @@
 #                                defaults below (so they win): partition, --gres=gpu:1, --account, ...
 #   RUNS      --runs DIR         root of the run folders               (default: runs)
 #   RESULTS   --results DIR      where report.py writes tables/curves  (default: results)
-#   PROFILE   --profile P        paper (each script's defaults = the paper config) or quick;
-#                                --quick is --profile quick. Ablations, at the paper's budgets, or
+#   PROFILE   --profile P        paper (each script's defaults = the paper config), quick, or cost
+#                                (all five algorithms on the quick profile's sets, DT/FDT for 50
+#                                steps: their speed, not their score); --quick is --profile quick.
+#                                Ablations, at the paper's budgets, or
 #                                with -quick (dense-quick, ...) at the quick profile's:
 #                                  dense         every algorithm with the files' dense rewards
 #                                                (D4RL; robomimic: lift-mg-dense, can-mg-dense)
@@ -87,19 +89,22 @@ settings() {  # profile algo -> one line per setting the profile sweeps: "<name>
     esac
 }
 
-quick_flags() {  # algo dataset -> the quick profile's flags for that run
-    local algo="$1" dataset="$2" budget evals
+quick_flags() {  # algo dataset -> the quick (or cost) profile's flags for that run
+    local algo="$1" dataset="$2" robosuite=0 budget evals
+    [[ "$dataset" == lift* || "$dataset" == can* ]] && robosuite=1
     case "$algo" in
-        dt|fdt) budget="--epochs 2 --steps-per-epoch 25" ;;  # enough to measure its cost, not to learn
+        dt|fdt) budget="--epochs 6 --steps-per-epoch 500 --batch-size 64 --warmup-steps 500 --precision bf16"
+                [ "$PROFILE" = cost ] && budget="--epochs 2 --steps-per-epoch 25" ;;  # its cost, not its score
         cql)    budget="--epochs 4 --steps-per-epoch 250" ;;
-        *)      budget="--epochs 10 --steps-per-epoch 1000" ;;
+        *)      budget="--epochs 10 --steps-per-epoch 1000"
+                [ $robosuite = 1 ] && budget="--epochs 20 --steps-per-epoch 1000" ;;
     esac
-    case "$dataset" in  # robosuite: 20k steps, evaluated every 5k on 10 episodes
-        lift*|can*) evals="--eval-every 5 --eval-episodes 10 --final-eval-episodes 10 --eval-envs 10"
-                    [ "$algo" = bc ] || [ "$algo" = fbc ] && budget="--epochs 20 --steps-per-epoch 1000" ;;
-        *)          evals="--eval-every 2 --eval-episodes 10 --final-eval-episodes 20 --eval-envs 20" ;;
+    case "$algo:$robosuite:$PROFILE" in  # robosuite episodes cost seconds each: fewer of them
+        dt:0:*quick|fdt:0:*quick) evals="--eval-every 1 --eval-episodes 10 --final-eval-episodes 20 --eval-envs 10" ;;
+        dt:*|fdt:*|cql:*)         evals="--eval-every 1 --eval-episodes 5 --final-eval-episodes 5 --eval-envs 5" ;;
+        *:1:*)                    evals="--eval-every 5 --eval-episodes 10 --final-eval-episodes 10 --eval-envs 10" ;;
+        *)                        evals="--eval-every 2 --eval-episodes 10 --final-eval-episodes 20 --eval-envs 20" ;;
     esac
-    [ "$algo" != bc ] && [ "$algo" != fbc ] && evals="--eval-every 1 --eval-episodes 5 --final-eval-episodes 5 --eval-envs 5"
     echo "$budget $evals"
 }
 
@@ -130,15 +135,15 @@ while [ $# -gt 0 ]; do
 done
 
 PROFILE="${PROFILE:-paper}"
-QUICK=0; [ "$PROFILE" = quick ] || [[ "$PROFILE" == *-quick ]] && QUICK=1
-SWEEP="${PROFILE%-quick}"  # what the profile varies (paper, quick: nothing)
+QUICK=0; [ "$PROFILE" = quick ] || [ "$PROFILE" = cost ] || [[ "$PROFILE" == *-quick ]] && QUICK=1
+SWEEP="${PROFILE%-quick}"  # what the profile varies (paper, quick, cost: nothing)
 case "$SWEEP" in  # the profile's algorithms and datasets (quick variants: the quick profile's datasets)
-    paper|quick)  default_algos="$PAPER_ALGOS" default_datasets="$PAPER_DATASETS" ;;
+    paper|quick|cost) default_algos="$PAPER_ALGOS" default_datasets="$PAPER_DATASETS" ;;
     dense)        default_algos="$PAPER_ALGOS" default_datasets="$D4RL_DATASETS lift-mg-dense can-mg-dense" ;;
     filter)       default_algos="fbc fdt" default_datasets="$D4RL_DATASETS" ;;
     conditioning) default_algos="dt fdt" default_datasets="$PAPER_DATASETS" ;;
     data-size)    default_algos="fbc dt" default_datasets="$PAPER_DATASETS" ;;
-    *) die "unknown profile '$PROFILE' (paper, quick, dense, filter, conditioning, data-size, or one of the last four with -quick)" ;;
+    *) die "unknown profile '$PROFILE' (paper, quick, cost, dense, filter, conditioning, data-size, or one of the last four with -quick)" ;;
 esac
 [ "$PROFILE" = quick ] && default_algos="$QUICK_ALGOS"
 [ "$QUICK" = 1 ] && default_datasets="$QUICK_DATASETS"

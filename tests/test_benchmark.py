@@ -81,6 +81,28 @@ def test_dry_run_quick_profile_adds_small_budgets_that_extra_arguments_override(
     assert "profile quick, JOBS=2" in proc.stdout
 
 
+def opt_value(cmd, flag):
+    """The value of the last `flag` on a command line (the one the script's parser keeps)."""
+    return cmd[len(cmd) - 1 - cmd[::-1].index(flag) + 1]
+
+
+def test_quick_dt_learns_and_the_cost_profile_keeps_the_cost_only_budget(tmp_path):
+    quick = commands(bench("--quick", "--algos", "dt fdt", "--dry-run", cwd=tmp_path).stdout)
+    assert len(quick) == 2 * 2 * 3
+    for cmd in quick:  # the quick DT budget: thousands of steps at a CPU's batch (README)
+        steps = int(opt_value(cmd, "--epochs")) * int(opt_value(cmd, "--steps-per-epoch"))
+        assert steps >= 1000 and opt_value(cmd, "--batch-size") == "64" and opt_value(cmd, "--precision") == "bf16"
+    proc = bench("--profile", "cost", "--dry-run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    cost = commands(proc.stdout)
+    assert {run_key(c)[:3] for c in cost} == {(a, d, s) for a in PAPER_ALGOS
+                                              for d in ("hopper-medium-replay", "hopper-medium-expert") for s in (0, 1, 2)}
+    for cmd in cost:
+        if run_key(cmd)[0] in ("dt", "fdt"):  # 50 steps at the paper's batch: a cost, not a score
+            assert int(opt_value(cmd, "--epochs")) * int(opt_value(cmd, "--steps-per-epoch")) == 50
+            assert "--batch-size" not in cmd
+
+
 def test_dry_run_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
     runs = tmp_path / "runs"
     (runs / "bc__hopper-medium__s0").mkdir(parents=True)
