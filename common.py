@@ -657,9 +657,9 @@ class RobosuiteEnv(gym.Env):
         kwargs["controller_configs"] = refactor_composite_controller_config(
             kwargs["controller_configs"], robots[0], ["right"]
         )
+        self.dense = bool(kwargs.get("reward_shaping", False))
         # hard_reset stays on (robosuite's default): reloading the model at each reset is slower,
         # but a soft reset leaks state between episodes, and same seed must mean same episode
-        self.dense = bool(kwargs.get("reward_shaping", False))
         kwargs.update(
             has_renderer=False, has_offscreen_renderer=render, use_camera_obs=False,
             use_object_obs=True, ignore_done=True, reward_shaping=self.dense, horizon=horizon,
