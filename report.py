@@ -422,9 +422,10 @@ def budget_line(budgets: dict) -> tuple[str, set]:
     cost_only = {a for a in budgets if samples[a] < max(samples.values()) / 10 or steps_of[a] < max(steps_of.values()) / 10}
     parts = [f"{a.upper()} " + " or ".join(f"{steps:,} steps × batch {batch}" + (f" × K {k}" if k > 1 else "")
                                            for steps, batch, k in b) + f" = {samples[a]:,} samples" for a, b in budgets.items()]
+    legend = (" (cost only): under a tenth of the largest in gradient steps or in samples, a budget that measures "
+              "a method's cost, not what it can learn." if cost_only else "")
     return ("Budgets differ between the methods of this table (gradient steps × batch × context length): "
-            + "; ".join(parts) + ". (cost only): under a tenth of the largest in gradient steps or in samples, a budget "
-            "that measures a method's cost, not what it can learn."), cost_only
+            + "; ".join(parts) + "." + legend), cost_only
 
 
 def table_markdown(table: Table, algos, expected: int, budgets: Optional[dict] = None) -> str:

@@ -242,6 +242,17 @@ def test_unequal_budgets_get_a_budget_line_and_cost_only_marks(tmp_path):
     assert "But DT trained on a cost-only budget (under a tenth of the largest), so this compares budgets" in md
 
 
+def test_unequal_budgets_within_ten_times_get_the_line_but_no_mark(tmp_path):
+    root = tmp_path / "runs"
+    for seed in (0, 1):  # the quick profile's: DT 3k steps x 64 x K 20, FBC 10k steps x 100 (a quarter of the samples)
+        set_config(make_run(root, "fbc", "hopper-medium", seed, 60.0), batch_size=100, epochs=10)
+        set_config(make_run(root, "dt", "hopper-medium", seed, 50.0), batch_size=64, context_len=20, epochs=6,
+                   steps_per_epoch=500)
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False,
+                                 expected_seeds=2))
+    assert "DT 3,000 steps × batch 64 × K 20 = 3,840,000 samples" in md and "(cost only)" not in md
+
+
 def test_equal_budgets_print_nothing_extra(tmp_path):
     root = tmp_path / "runs"
     for seed in (0, 1):
