@@ -74,7 +74,8 @@ REGISTERED=" $(echo $PAPER_DATASETS) lift-mg-dense can-mg-dense "
 # medium-expert BC 81.2 ± 6.2 vs FBC 92.0 ± 0.2 (on Hopper data in the D4RL layout, not D4RL's own files).
 # Left out by default: robomimic (each of its 400-step episodes costs ~3 s of robosuite) and DT/FDT/CQL
 # (a DT step, batch 512 x 60 tokens, takes seconds on a CPU). Name them in ALGOS/DATASETS to add them;
-# they get the flags below.
+# they get the flags below: DT/FDT 3000 steps at batch 64, which learn (README; 47 min on 2 cores
+# with BC and FBC), CQL 1000 steps, which measure its cost only.
 QUICK_ALGOS="bc fbc"
 QUICK_DATASETS="hopper-medium-replay hopper-medium-expert"
 QUICK_SEEDS="0 1 2"
@@ -83,7 +84,7 @@ settings() {  # profile algo -> one line per setting the profile sweeps: "<name>
     case "$1" in
         dense)        echo "dense --reward dense" ;;
         filter)       for p in 1 2 5 10 25 50 100; do echo "top$p --top-percent $p"; done ;;
-        conditioning) for k in 1 5 20; do echo "k$k --context-len $k"; echo "k$k-noreturn --context-len $k --condition-on-return False"; done ;;
+        conditioning) for k in 1 5 20; do echo "k$k --context-len $k"; echo "k$k-noreturn --context-len $k --no-condition-on-return"; done ;;
         data-size)    for f in 10:0.1 25:0.25 50:0.5 100:1; do echo "frac${f%%:*} --data-fraction ${f#*:}"; done ;;
         *)            echo "-" ;;
     esac

@@ -97,6 +97,8 @@ def test_quick_dt_learns_and_the_cost_profile_keeps_the_cost_only_budget(tmp_pat
     cost = commands(proc.stdout)
     assert {run_key(c)[:3] for c in cost} == {(a, d, s) for a in PAPER_ALGOS
                                               for d in ("hopper-medium-replay", "hopper-medium-expert") for s in (0, 1, 2)}
+    for cmd in quick + cost:
+        assert_parses(cmd)
     for cmd in cost:
         if run_key(cmd)[0] in ("dt", "fdt"):  # 50 steps at the paper's batch: a cost, not a score
             assert int(opt_value(cmd, "--epochs")) * int(opt_value(cmd, "--steps-per-epoch")) == 50
@@ -243,7 +245,7 @@ D4RL_SETS = [d for d in PAPER_DATASETS if not d.endswith("-mg")]
     ("filter", ["fbc", "fdt"], D4RL_SETS, {f"top{p}": ["--top-percent", str(p)] for p in (1, 2, 5, 10, 25, 50, 100)}),
     ("conditioning", ["dt", "fdt"], PAPER_DATASETS,
      {**{f"k{k}": ["--context-len", str(k)] for k in (1, 5, 20)},
-      **{f"k{k}-noreturn": ["--context-len", str(k), "--condition-on-return", "False"] for k in (1, 5, 20)}}),
+      **{f"k{k}-noreturn": ["--context-len", str(k), "--no-condition-on-return"] for k in (1, 5, 20)}}),
     ("data-size", ["fbc", "dt"], PAPER_DATASETS,
      {"frac10": ["--data-fraction", "0.1"], "frac25": ["--data-fraction", "0.25"], "frac50": ["--data-fraction", "0.5"],
       "frac100": ["--data-fraction", "1"]}),
@@ -258,6 +260,24 @@ def test_each_ablation_profile_lists_its_runs(tmp_path, profile, algos, datasets
     quick = commands(bench("--profile", f"{profile}-quick", "--dry-run", cwd=tmp_path).stdout)
     assert len(quick) == len(algos) * 2 * 3 * len(settings)  # the quick profile's 2 Hopper sets, 3 seeds
     assert all("--steps-per-epoch" in c for c in quick)
+    for cmd in {tuple(c[:2] + c[8:]) for c in cmds + quick}:  # each setting's flags as the script parses them
+        assert_parses(list(cmd))
+
+
+def assert_parses(cmd):
+    """The script's own command line (tyro) accepts the arguments of `cmd` (python script args...)."""
+    import importlib
+
+    import tyro
+
+    sys.path.insert(0, str(ROOT / "algos"))
+    try:
+        module = importlib.import_module(Path(cmd[1]).stem)
+        tyro.cli(module.Args, args=cmd[2:])
+    except SystemExit as exit_:
+        raise AssertionError(f"{Path(cmd[1]).name} refuses {' '.join(cmd[2:])}") from exit_
+    finally:
+        sys.path.remove(str(ROOT / "algos"))
 
 
 def test_the_scripts_run_from_outside_the_checkout_on_a_non_editable_install(tmp_path, d4rl_file):
