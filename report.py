@@ -72,8 +72,9 @@ class Args:
     """table columns (default: every algorithm with a run, in the paper's order)"""
     curves: bool = True
     """draw the learning-curve PNGs"""
-    bootstrap_reps: int = 2000
-    """stratified-bootstrap repetitions of the aggregate statistics (rliable)"""
+    bootstrap_reps: int = 10_000
+    """stratified-bootstrap repetitions of the aggregate statistics (rliable); 10k: CI endpoints move by
+    at most 0.02 between bootstrap seeds on 275 runs, in under a minute on 2 cores (README)"""
     bootstrap_seed: int = 0
     """seed of the bootstrap: the same runs and seed give the same report"""
 

@@ -80,7 +80,7 @@ def sweep(tmp_path_factory):
     # an unfinished run (no summary.json): counted, never averaged in; its folder name says nothing
     make_run(root, "fbc", "walker2d-medium", 3, final=0.0, best=999.0, finished=False, folder="interrupted")
     out = tmp_path_factory.mktemp("results")
-    text = report.main(report.Args(runs=str(root), out=str(out), expected_seeds=5))
+    text = report.main(report.Args(runs=str(root), out=str(out), expected_seeds=5, bootstrap_reps=200))
     cells = {}
     with open(out / "tables.csv") as f:
         for row in csv.DictReader(f):
@@ -223,7 +223,7 @@ def test_report_runs_with_no_runs_and_with_forced_empty_columns(tmp_path):
     runs = tmp_path / "runs"
     for seed, final in enumerate([10, 20]):
         make_run(runs, "fbc", "hopper-medium", seed, float(final))
-    text = report.main(report.Args(runs=str(runs), out=str(tmp_path / "r1"), expected_seeds=2,
+    text = report.main(report.Args(runs=str(runs), out=str(tmp_path / "r1"), expected_seeds=2, bootstrap_reps=200,
                                    algos=("bc", "cql", "dt", "fbc", "fdt")))
     assert md_row(text, T1_FINAL, "Hopper - Medium") == ["—", "—", "—", "**15.00 ± 5.00**", "—"]
     assert "Table 2" not in text  # no robomimic runs: no robomimic table
