@@ -23,15 +23,17 @@ SHARED_DATASETS = Path(os.environ.get("SHARED_DATASETS", Path(__file__).resolve(
 
 def shared_dataset(stem: str) -> Path:
     """SHARED_DATASETS/<stem>.hdf5, or skip the test where it is absent. Under CI=true a missing file
-    fails instead wherever the folder holding SHARED_DATASETS exists, so renaming the datasets (or
-    one file) cannot turn CI green; a machine with no shared folder at all still skips."""
+    fails instead where the data was moved rather than never there: the folder exists without it, or
+    .hdf5 files lie elsewhere in the folder above. So renaming the datasets (or one file) cannot
+    turn CI green, and a machine with no datasets at all still skips."""
     import pytest
 
     path = SHARED_DATASETS / f"{stem}.hdf5"
     if path.exists():
         return path
-    if os.environ.get("CI", "").lower() == "true" and SHARED_DATASETS.parent.exists():
-        pytest.fail(f"{path} is missing, but {SHARED_DATASETS.parent} exists: was the dataset renamed?")
+    moved = SHARED_DATASETS.exists() or (SHARED_DATASETS.parent.exists() and any(SHARED_DATASETS.parent.rglob("*.hdf5")))
+    if os.environ.get("CI", "").lower() == "true" and moved:
+        pytest.fail(f"{path} is missing, but the shared datasets are there: was it renamed?")
     pytest.skip(f"{path} is absent")
 
 # env_args of SHARED_DATASETS/lift_mg_like.hdf5 (robosuite 1.5.2, Panda, OSC_POSE composite

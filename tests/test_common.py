@@ -931,20 +931,24 @@ SHARED = {
 def test_a_missing_shared_dataset_skips_but_fails_under_ci(tmp_path, monkeypatch):
     import fixtures
 
-    monkeypatch.setattr(fixtures, "SHARED_DATASETS", tmp_path / "shared" / "datasets")
-    (tmp_path / "shared" / "renamed").mkdir(parents=True)
-    monkeypatch.delenv("CI", raising=False)
+    shared = tmp_path / "shared"
+    monkeypatch.setattr(fixtures, "SHARED_DATASETS", shared / "datasets")
+    (shared / "paper").mkdir(parents=True)  # a shared folder without datasets: nothing was moved
+    monkeypatch.setenv("CI", "true")
     with pytest.raises(pytest.skip.Exception):
+        shared_dataset("lift_mg_like")
+    (shared / "renamed").mkdir()  # the datasets folder renamed
+    (shared / "renamed" / "lift_mg_like.hdf5").touch()
+    monkeypatch.delenv("CI")
+    with pytest.raises(pytest.skip.Exception):  # outside CI: skipped
         shared_dataset("lift_mg_like")
     monkeypatch.setenv("CI", "true")
     with pytest.raises(pytest.fail.Exception, match="lift_mg_like.hdf5 is missing.*renamed"):
         shared_dataset("lift_mg_like")
-    (tmp_path / "shared" / "datasets").mkdir()
-    (tmp_path / "shared" / "datasets" / "lift_mg_like.hdf5").touch()
-    assert shared_dataset("lift_mg_like") == tmp_path / "shared" / "datasets" / "lift_mg_like.hdf5"
-    monkeypatch.setattr(fixtures, "SHARED_DATASETS", tmp_path / "nowhere" / "datasets")
-    with pytest.raises(pytest.skip.Exception):  # no shared folder on this machine at all
-        shared_dataset("lift_mg_like")
+    (shared / "renamed").rename(shared / "datasets")
+    assert shared_dataset("lift_mg_like") == shared / "datasets" / "lift_mg_like.hdf5"
+    with pytest.raises(pytest.fail.Exception):  # one file renamed inside the folder
+        shared_dataset("can_mg_like")
 
 
 def test_fixture_env_args_are_the_shared_files():
