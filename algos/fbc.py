@@ -323,5 +323,9 @@ if __name__ == "__main__":
     except common.DatasetError as err:
         sys.exit(f"error: {err}")
     except Stopped as err:
+        if cli_args.track:  # end the wandb run now: a session resumed at once must find its id free
+            import wandb
+
+            wandb.finish(exit_code=STOPPED_EXIT)
         print(f"\nstopped by {err}: --resume continues from the checkpoint of the last finished epoch", file=sys.stderr)
         sys.exit(STOPPED_EXIT)

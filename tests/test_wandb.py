@@ -25,7 +25,9 @@ def test_offline_wandb_holds_the_logged_numbers_and_a_resumed_run_keeps_its_id(d
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.time() + 120
-        while not (run / "evals.csv").exists() and time.time() < deadline and proc.poll() is None:
+        # after epoch 1's evaluation and its checkpoint (written just after evals.csv)
+        while not ((run / "evals.csv").exists() and (run / "checkpoint.pt").exists()) and time.time() < deadline \
+                and proc.poll() is None:
             time.sleep(0.05)
         proc.send_signal(signal.SIGUSR1)
         _, stderr = proc.communicate(timeout=60)
