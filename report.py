@@ -156,7 +156,7 @@ def load_runs(root: Path) -> tuple[list[Run], list[str]]:
     """Every run folder under `root`; a second folder of the same (algo, dataset, seed) is left out
     (a finished one is preferred) and named in the returned warnings."""
     found, warnings = {}, []
-    for folder, _, files in sorted(os.walk(root)):
+    for folder, _, files in sorted(os.walk(root, followlinks=True)):  # a runs/ of links to run folders too
         if "summary.json" not in files and "config.json" not in files:
             continue
         folder = Path(folder)

@@ -237,3 +237,14 @@ def test_cli_writes_the_results_folder(sweep, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "## Table 1" in proc.stdout and "## Aggregate statistics" in proc.stdout
     assert {p.name for p in out.iterdir()} == {"report.md", "tables.csv", "cost.csv", "aggregates"}
+
+
+def test_run_folders_may_be_links(tmp_path):
+    """A runs/ folder gathered from several sweeps by symbolic links reports them like copies."""
+    for seed, final in enumerate([10, 20]):
+        make_run(tmp_path / "sweep", "fbc", "hopper-medium", seed, float(final))
+    (tmp_path / "runs").mkdir()
+    for run in (tmp_path / "sweep").iterdir():
+        (tmp_path / "runs" / run.name).symlink_to(run)
+    runs, _ = report.load_runs(tmp_path / "runs")
+    assert sorted(r.seed for r in runs) == [0, 1]
