@@ -872,7 +872,7 @@ class BatchedEnvs:
         for g, obs in enumerate(first_obs):
             self.obs[g::groups] = obs
         self.done = np.zeros(n, dtype=bool)
-        self.returns = np.zeros(n)  # the env's own reward: dense on D4RL, success (or shaped, --reward dense) on robomimic
+        self.returns = np.zeros(n)  # the env's reward: dense on D4RL; robomimic: success, or shaped (--reward dense)
         self.successes = np.zeros(n, dtype=bool)
         return self.obs
 

@@ -641,7 +641,7 @@ def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> fl
     """rliable's P(X > Y) (its `metrics.probability_of_improvement`): per dataset, the Mann-Whitney U
     of X over Y / (n_x n_y), i.e. the fraction of (x, y) run pairs with x > y, ties counting half;
     averaged over datasets. Counted here in one array operation: rliable's per-dataset scipy calls
-    (with a p-value it discards) cost 2 ms each, 60% of a report at 2000 bootstrap repetitions.
+    (with a p-value it discards) cost 2 ms each, over half of a report at 2000 bootstrap repetitions.
     Equal to rliable's (tests/test_report_stats.py)."""
     x, y = scores_x[:, None, :], scores_y[None, :, :]
     return float(np.mean((x > y).mean((0, 1)) + 0.5 * (x == y).mean((0, 1))))

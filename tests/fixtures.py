@@ -31,7 +31,8 @@ def shared_dataset(stem: str) -> Path:
     path = SHARED_DATASETS / f"{stem}.hdf5"
     if path.exists():
         return path
-    moved = SHARED_DATASETS.exists() or (SHARED_DATASETS.parent.exists() and any(SHARED_DATASETS.parent.rglob("*.hdf5")))
+    above = SHARED_DATASETS.parent
+    moved = SHARED_DATASETS.exists() or (above.exists() and any(above.rglob("*.hdf5")))
     if os.environ.get("CI", "").lower() == "true" and moved:
         pytest.fail(f"{path} is missing, but the shared datasets are there: was it renamed?")
     pytest.skip(f"{path} is absent")

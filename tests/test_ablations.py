@@ -2,7 +2,6 @@
 and training on a fraction of the trajectories."""
 
 import json
-from types import SimpleNamespace
 
 import gymnasium as gym
 import h5py
@@ -14,7 +13,6 @@ import bc
 import common
 import dt
 import fbc
-from fixtures import lift_env_args
 from test_bc import tiny
 from test_dt import RecordInputs, make_model, random_inputs, read_evals, tiny_args, weights
 
@@ -53,9 +51,8 @@ def test_robosuite_pays_the_reward_mode_and_dts_target_drops_by_it(robomimic_fil
     """The real Lift env of a robomimic set pays what the training rewards were (success only, or
     robosuite's shaped reward for --reward dense), and DT's target drops by each reward it pays."""
     data = common.load_dataset(str(robomimic_file), reward=reward)
-    env = data.make_env(check=False)
-    assert env.dense == (reward == "dense")
-    env = RecordRewards(common.RobosuiteEnv(data.env_args, horizon=12))
+    assert data.make_env(check=False).dense == (reward == "dense")  # the dataset's own eval env
+    env = RecordRewards(common.RobosuiteEnv(data.env_args, horizon=12))  # the same env, a short episode
     model = RecordInputs()
     returns, _ = dt.evaluate(model, common.BatchedEnvs([env]), data, 1, 0, target_return=5.0, rtg_scale=2.0,
                              context_len=1, device=torch.device("cpu"))

@@ -165,8 +165,6 @@ def send_usr1(slurm, task):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-
-
 def stop_mid_run_and_start_again(slurm, run, stop):
     """Once `run` has a checkpoint, stop its task with `stop(task)`; when SLURM has requeued it, let it
     start at once (SLURM holds a requeued job ~2 minutes)."""

@@ -26,8 +26,6 @@ STOP_SIGNAL = {"bc": signal.SIGUSR1, "fbc": signal.SIGTERM, "cql": signal.SIGUSR
                "fdt": signal.SIGUSR1}
 
 
-
-
 @pytest.mark.parametrize("algo", list(SMALL))
 def test_a_stop_signal_keeps_the_last_epoch_and_resume_ends_as_uninterrupted(algo, d4rl_file, tmp_path):
     # epochs 1 and 3 end without an evaluation: their checkpoint is the per-epoch one
