@@ -32,7 +32,9 @@
 #                                  conditioning  DT, FDT with K = 1, 5, 20, each with and without
 #                                                return conditioning
 #                                  data-size     FBC, DT on 10, 25, 50, 100% of the trajectories
-#                                A run of a setting goes to <algo>__<dataset>__<setting>__s<seed>.
+#                                A run of a setting goes to <algo>__<dataset>__<setting>__s<seed>;
+#                                the paper's own value (top 10%, 100%, K = 20 on D4RL / 1 on
+#                                robomimic, with returns) is the paper run, <algo>__<dataset>__s<seed>.
 #   PYTHON                       interpreter                           (default: python)
 #   OMP_NUM_THREADS              threads per run (default with JOBS > 1: cores / JOBS, each run pinned
 #                                to its own cores; slurm: the task's --cpus-per-task)
@@ -80,19 +82,28 @@ QUICK_ALGOS="bc fbc"
 QUICK_DATASETS="hopper-medium-replay hopper-medium-expert"
 QUICK_SEEDS="0 1 2"
 
-settings() {  # profile algo -> one line per setting the profile sweeps: "<name> <script flags>" ("-": the defaults)
+is_robosuite() { [[ "$1" == lift* || "$1" == can* ]]; }  # dataset name -> a robomimic task?
+
+settings() {  # profile dataset -> one line per setting the profile sweeps: "<name> <script flags>"
+    # "-": the scripts' defaults, the paper's setting. A sweep's value that is the paper's (top 10%, all the
+    # data, K = 20 on D4RL and 1 on robomimic, with returns) is that run: the paper sweep's folder, shared.
+    local paper_k=20
+    is_robosuite "$2" && paper_k=1
     case "$1" in
         dense)        echo "dense --reward dense" ;;
-        filter)       for p in 1 2 5 10 25 50 100; do echo "top$p --top-percent $p"; done ;;
-        conditioning) for k in 1 5 20; do echo "k$k --context-len $k"; echo "k$k-noreturn --context-len $k --no-condition-on-return"; done ;;
-        data-size)    for f in 10:0.1 25:0.25 50:0.5 100:1; do echo "frac${f%%:*} --data-fraction ${f#*:}"; done ;;
+        filter)       for p in 1 2 5 10 25 50 100; do [ $p = 10 ] && echo "-" || echo "top$p --top-percent $p"; done ;;
+        conditioning) for k in 1 5 20; do
+                          [ $k = $paper_k ] && echo "-" || echo "k$k --context-len $k"
+                          echo "k$k-noreturn --context-len $k --no-condition-on-return"
+                      done ;;
+        data-size)    for f in 10:0.1 25:0.25 50:0.5; do echo "frac${f%%:*} --data-fraction ${f#*:}"; done; echo "-" ;;
         *)            echo "-" ;;
     esac
 }
 
 quick_flags() {  # algo dataset -> the quick (or cost) profile's flags for that run
     local algo="$1" dataset="$2" robosuite=0 budget evals
-    [[ "$dataset" == lift* || "$dataset" == can* ]] && robosuite=1
+    is_robosuite "$dataset" && robosuite=1
     case "$algo" in
         dt|fdt) budget="--epochs 6 --steps-per-epoch 500 --batch-size 64 --warmup-steps 500 --precision bf16"
                 [ "$PROFILE" = cost ] && budget="--epochs 2 --steps-per-epoch 25" ;;  # its cost, not its score
@@ -246,7 +257,7 @@ for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has
                 RUN_DIRS+=("$run_dir")
                 cmd="$(printf '%q ' "${cmd[@]}")"
                 RUN_CMDS+=("${cmd% }")
-            done <<< "$(settings "$SWEEP" "$algo")"
+            done <<< "$(settings "$SWEEP" "$name")"
         done
     done
 done

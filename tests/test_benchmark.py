@@ -240,28 +240,49 @@ def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
 D4RL_SETS = [d for d in PAPER_DATASETS if not d.endswith("-mg")]
 
 
+def conditioning_settings(dataset):  # K = 1, 5, 20 with and without returns; with returns at the paper's K is "-"
+    paper_k = 1 if dataset.startswith(("lift", "can")) else 20
+    return {**{("-" if k == paper_k else f"k{k}"): ([] if k == paper_k else ["--context-len", str(k)]) for k in (1, 5, 20)},
+            **{f"k{k}-noreturn": ["--context-len", str(k), "--no-condition-on-return"] for k in (1, 5, 20)}}
+
+
 @pytest.mark.parametrize("profile, algos, datasets, settings", [
-    ("dense", PAPER_ALGOS, D4RL_SETS + ["lift-mg-dense", "can-mg-dense"], {"dense": ["--reward", "dense"]}),
-    ("filter", ["fbc", "fdt"], D4RL_SETS, {f"top{p}": ["--top-percent", str(p)] for p in (1, 2, 5, 10, 25, 50, 100)}),
-    ("conditioning", ["dt", "fdt"], PAPER_DATASETS,
-     {**{f"k{k}": ["--context-len", str(k)] for k in (1, 5, 20)},
-      **{f"k{k}-noreturn": ["--context-len", str(k), "--no-condition-on-return"] for k in (1, 5, 20)}}),
+    ("dense", PAPER_ALGOS, D4RL_SETS + ["lift-mg-dense", "can-mg-dense"], lambda d: {"dense": ["--reward", "dense"]}),
+    ("filter", ["fbc", "fdt"], D4RL_SETS,
+     lambda d: {("-" if p == 10 else f"top{p}"): ([] if p == 10 else ["--top-percent", str(p)]) for p in (1, 2, 5, 10, 25, 50, 100)}),
+    ("conditioning", ["dt", "fdt"], PAPER_DATASETS, conditioning_settings),
     ("data-size", ["fbc", "dt"], PAPER_DATASETS,
-     {"frac10": ["--data-fraction", "0.1"], "frac25": ["--data-fraction", "0.25"], "frac50": ["--data-fraction", "0.5"],
-      "frac100": ["--data-fraction", "1"]}),
+     lambda d: {"frac10": ["--data-fraction", "0.1"], "frac25": ["--data-fraction", "0.25"],
+                "frac50": ["--data-fraction", "0.5"], "-": []}),
 ])
 def test_each_ablation_profile_lists_its_runs(tmp_path, profile, algos, datasets, settings):
+    """Each setting's run, in <algo>__<dataset>__<setting>__s<seed> with the setting's flags; the
+    paper's own value ("-") is the paper sweep's run: its folder and no flags, so it is shared."""
     proc = bench("--profile", profile, "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     cmds = commands(proc.stdout)
-    expected = {(a, d, s, f"runs/{a}__{d}__{name}__s{s}", tuple(flags))
-                for a in algos for d in datasets for s in range(5) for name, flags in settings.items()}
+    folder = lambda a, d, name, s: f"runs/{a}__{d}__s{s}" if name == "-" else f"runs/{a}__{d}__{name}__s{s}"  # noqa: E731
+    expected = {(a, d, s, folder(a, d, name, s), tuple(flags))
+                for a in algos for d in datasets for s in range(5) for name, flags in settings(d).items()}
     assert {(*run_key(c), tuple(c[8:])) for c in cmds} == expected  # paper budgets: the setting's flags only
     quick = commands(bench("--profile", f"{profile}-quick", "--dry-run", cwd=tmp_path).stdout)
-    assert len(quick) == len(algos) * 2 * 3 * len(settings)  # the quick profile's 2 Hopper sets, 3 seeds
+    assert len(quick) == len(algos) * 2 * 3 * len(settings("hopper"))  # the quick profile's 2 Hopper sets, 3 seeds
     assert all("--steps-per-epoch" in c for c in quick)
     for cmd in {tuple(c[:2] + c[8:]) for c in cmds + quick}:  # each setting's flags as the script parses them
         assert_parses(list(cmd))
+
+
+def test_an_ablation_sweep_skips_the_paper_sweeps_finished_run(tmp_path):
+    """The filter profile's top 10% is the paper's FBC run: finished there, the ablation does not redo it."""
+    done = tmp_path / "runs" / "fbc__hopper-medium__s0"
+    done.mkdir(parents=True)
+    (done / "summary.json").write_text("{}")
+    proc = bench("--profile", "filter", "--algos", "fbc", "--datasets", "hopper-medium", "--seeds", "0", "--dry-run",
+                 cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "# skip runs/fbc__hopper-medium__s0 (finished" in proc.stdout
+    assert sorted(run_key(c)[3] for c in commands(proc.stdout)) == sorted(
+        f"runs/fbc__hopper-medium__top{p}__s0" for p in (1, 2, 5, 25, 50, 100))
 
 
 def assert_parses(cmd):
