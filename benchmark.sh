@@ -77,7 +77,8 @@ REGISTERED=" $(echo $PAPER_DATASETS) lift-mg-dense can-mg-dense "
 # Left out by default: robomimic (each of its 400-step episodes costs ~3 s of robosuite) and DT/FDT/CQL
 # (a DT step, batch 512 x 60 tokens, takes seconds on a CPU). Name them in ALGOS/DATASETS to add them;
 # they get the flags below: DT/FDT 3000 steps at batch 64, which learn (README; 47 min on 2 cores
-# with BC and FBC), CQL 1000 steps, which measure its cost only.
+# with BC and FBC), CQL 50 steps at its batch of 2048 (0.4 steps/s on one core), which measure its cost
+# only. The -quick ablations leave CQL out too (dense-quick: BC, FBC, DT, FDT) unless ALGOS names it.
 QUICK_ALGOS="bc fbc"
 QUICK_DATASETS="hopper-medium-replay hopper-medium-expert"
 QUICK_SEEDS="0 1 2"
@@ -107,7 +108,7 @@ quick_flags() {  # algo dataset -> the quick (or cost) profile's flags for that 
     case "$algo" in
         dt|fdt) budget="--epochs 6 --steps-per-epoch 500 --batch-size 64 --warmup-steps 500 --precision bf16"
                 [ "$PROFILE" = cost ] && budget="--epochs 2 --steps-per-epoch 25" ;;  # its cost, not its score
-        cql)    budget="--epochs 4 --steps-per-epoch 250" ;;
+        cql)    budget="--epochs 2 --steps-per-epoch 25" ;;  # its cost, not its score, in every quick profile
         *)      budget="--epochs 10 --steps-per-epoch 1000"
                 [ $robosuite = 1 ] && budget="--epochs 20 --steps-per-epoch 1000" ;;
     esac
@@ -158,6 +159,7 @@ case "$SWEEP" in  # the profile's algorithms and datasets (quick variants: the q
     *) die "unknown profile '$PROFILE' (paper, quick, cost, dense, filter, conditioning, data-size, or one of the last four with -quick)" ;;
 esac
 [ "$PROFILE" = quick ] && default_algos="$QUICK_ALGOS"
+[[ "$PROFILE" == *-quick ]] && default_algos="$(echo $default_algos | tr ' ' '\n' | grep -vx cql | tr '\n' ' ')"
 [ "$QUICK" = 1 ] && default_datasets="$QUICK_DATASETS"
 ALGOS="${ALGOS:-$default_algos}" DATASETS="${DATASETS:-$default_datasets}"
 if [ "$QUICK" = 1 ]; then SEEDS="${SEEDS:-$QUICK_SEEDS}" JOBS="${JOBS:-2}"; else SEEDS="${SEEDS:-0 1 2 3 4}"; fi

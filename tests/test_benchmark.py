@@ -100,7 +100,7 @@ def test_quick_dt_learns_and_the_cost_profile_keeps_the_cost_only_budget(tmp_pat
     for cmd in quick + cost:
         assert_parses(cmd)
     for cmd in cost:
-        if run_key(cmd)[0] in ("dt", "fdt"):  # 50 steps at the paper's batch: a cost, not a score
+        if run_key(cmd)[0] in ("dt", "fdt", "cql"):  # 50 steps at the paper's batch: a cost, not a score
             assert int(opt_value(cmd, "--epochs")) * int(opt_value(cmd, "--steps-per-epoch")) == 50
             assert "--batch-size" not in cmd
 
@@ -266,7 +266,9 @@ def test_each_ablation_profile_lists_its_runs(tmp_path, profile, algos, datasets
                 for a in algos for d in datasets for s in range(5) for name, flags in settings(d).items()}
     assert {(*run_key(c), tuple(c[8:])) for c in cmds} == expected  # paper budgets: the setting's flags only
     quick = commands(bench("--profile", f"{profile}-quick", "--dry-run", cwd=tmp_path).stdout)
-    assert len(quick) == len(algos) * 2 * 3 * len(settings("hopper"))  # the quick profile's 2 Hopper sets, 3 seeds
+    quick_algos = [a for a in algos if a != "cql"]  # CQL's quick budget measures cost only: named, not default
+    assert {run_key(c)[0] for c in quick} == set(quick_algos)
+    assert len(quick) == len(quick_algos) * 2 * 3 * len(settings("hopper"))  # the quick profile's 2 Hopper sets, 3 seeds
     assert all("--steps-per-epoch" in c for c in quick)
     for cmd in {tuple(c[:2] + c[8:]) for c in cmds + quick}:  # each setting's flags as the script parses them
         assert_parses(list(cmd))
