@@ -690,29 +690,40 @@ def iqm_curves(scores: Scores):
     return np.array(steps), wall, np.array([[at(r, "score") for r in row] for row in scores.runs])
 
 
+def interval_estimates(score_dict, func, reps: int, seed: int):
+    """rliable's point estimates and 95% stratified-bootstrap CIs of `func` for each (seeds, datasets)
+    matrix of `score_dict`; a fresh seeded bootstrap per call, so each statistic is reproducible alone."""
+    from numpy.random import RandomState
+    from rliable import library as rly
+
+    if not score_dict:
+        return {}, {}
+    # rliable's stratified bootstrap draws from NumPy's global generator (its random_state reaches only
+    # the independent one), so both are seeded here, and the global state is put back afterwards
+    global_state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():  # arch deprecates the RandomState that rliable hands it; same numbers
+            warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+            return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=RandomState(seed))
+    finally:
+        np.random.set_state(global_state)
+
+
+def iqm(scores: np.ndarray) -> np.ndarray:
+    """rliable's IQM of (seeds, datasets) scores, as a 1-element array (the bootstrap's shape)."""
+    return iqm_per_step(scores[..., None])
+
+
 def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[list[str], list[Path]]:
     """The report's "Aggregate statistics" markdown and the PNGs it shows."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from numpy.random import RandomState
-    from rliable import library as rly
     from rliable import metrics, plot_utils
 
-    def intervals(score_dict, func):  # a fresh seeded bootstrap per statistic: each is reproducible alone
-        if not score_dict:
-            return {}, {}
-        # rliable's stratified bootstrap draws from NumPy's global generator (its random_state reaches only
-        # the independent one), so both are seeded here, and the global state is put back afterwards
-        global_state = np.random.get_state()
-        np.random.seed(seed)
-        try:
-            with warnings.catch_warnings():  # arch deprecates the RandomState that rliable hands it; same numbers
-                warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
-                return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=RandomState(seed))
-        finally:
-            np.random.set_state(global_state)
+    intervals = lambda score_dict, func: interval_estimates(score_dict, func, reps, seed)  # noqa: E731
 
     def save(fig, name):
         path = out / "aggregates" / name
@@ -721,7 +732,7 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
         plt.close(fig)
         pngs.append(path)
 
-    aggregate = lambda x: np.array([iqm_per_step(x[..., None])[0], metrics.aggregate_mean(x),  # noqa: E731
+    aggregate = lambda x: np.array([iqm(x)[0], metrics.aggregate_mean(x),  # noqa: E731
                                     metrics.aggregate_median(x), metrics.aggregate_optimality_gap(x)])
     rows_of, _, _ = assign_rows(runs)
     md, pngs = [], []
@@ -819,12 +830,12 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
         curves = {a: iqm_curves(per_algo[a]) for a in bootstrapped}
         curves = {a: c for a, c in curves.items() if c is not None}
         if curves:
-            iqm, iqm_cis = intervals({a: c[2] / scale for a, c in curves.items()}, iqm_per_step)
+            iqms, iqm_cis = intervals({a: c[2] / scale for a, c in curves.items()}, iqm_per_step)
             for x_index, suffix, xlabel in ((0, "steps", "gradient steps"), (1, "wallclock", "wall-clock seconds (train + eval)")):
                 fig, ax = plt.subplots(figsize=(5, 3.5))
                 for i, (a, c) in enumerate(curves.items()):
                     color = COLORS.get(a, f"C{i}")
-                    ax.plot(c[x_index], iqm[a], color=color, label=a.upper(), marker="o", ms=3)
+                    ax.plot(c[x_index], iqms[a], color=color, label=a.upper(), marker="o", ms=3)
                     ax.fill_between(c[x_index], iqm_cis[a][0], iqm_cis[a][1], color=color, alpha=0.2, lw=0)
                 ax.set(title=f"{title}: IQM", xlabel=xlabel, ylabel=f"IQM {unit}")
                 ax.grid(alpha=0.3)
@@ -852,41 +863,169 @@ def setting_label(algo: str, options: tuple, values: dict) -> str:
     return f"{algo.upper()} " + " ".join(labels[option](values[option]) for option in options)
 
 
-def ablation_section(paper_runs, ablation_runs, algos) -> list[str]:
-    """Per ablation: final score (mean ± std over finished seeds) per dataset and (method, setting),
-    the paper's setting included, and one sentence computed from those numbers."""
+def ablation_cells(runs, options) -> tuple[dict, dict]:
+    """(row label, algo, values of `options`) -> the final scores of the finished runs there, and
+    row label -> its benchmark ("d4rl", "robomimic", or "other")."""
+    cells, bench_of = {}, {}
+    for r in runs:
+        place = classify(r.dataset, r.config.get("env"))
+        values = {**PAPER_SETTING, **dict(r.setting)}
+        if "context_len" in options:
+            values.setdefault("context_len", r.config.get("context_len") or {"d4rl": 20, "robomimic": 1}.get(place[0] if place else "", None))
+        row = row_label(*place) if place else f"`{r.dataset}`"
+        bench_of[row] = place[0] if place else "other"
+        scores = cells.setdefault((row, r.algo, tuple(values[o] for o in options)), [])
+        if r.finished:
+            scores.append(float(r.summary["final_score"]))
+    return cells, bench_of
+
+
+def ablation_table(cells, rows, columns, options, extra=None) -> list[str]:
+    """One benchmark's rows (the paper's table layout: a row per dataset, then their average) and a
+    column per (method, setting); `extra`: (header, row -> cell) for one more column."""
+    fmt_scores = lambda v: f"{np.mean(v):.2f} ± {np.std(v):.2f} (n={len(v)})" if v else "—"  # noqa: E731
+    md = ["| Dataset | " + " | ".join(setting_label(a, options, dict(zip(options, v))) for a, v in columns)
+          + (f" | {extra[0]}" if extra else "") + " |", "|---|" + "---|" * (len(columns) + bool(extra))]
+    for row in rows:
+        md.append(f"| {row} | " + " | ".join(fmt_scores(cells.get((row, a, v), [])) for a, v in columns)
+                  + (f" | {extra[1](row)}" if extra else "") + " |")
+    if len(rows) > 1:
+        average = []
+        for a, v in columns:
+            means = [np.mean(cells[(row, a, v)]) for row in rows if cells.get((row, a, v))]
+            average.append("—" if not means else f"{np.mean(means):.2f}" + (f" ({len(means)}/{len(rows)} sets)" if len(means) < len(rows) else ""))
+        md.append("| Average | " + " | ".join(average) + (" |" if not extra else " | |"))
+    return md
+
+
+def dense_aggregates(paper_runs, dense_runs, algos, reps: int, seed: int) -> list[str]:
+    """Per benchmark and reward mode, on the datasets that have dense runs: each method's IQM of the
+    final score and P(DT > FBC), with the aggregate section's 95% stratified-bootstrap CIs where every
+    dataset has 2 seeds or more."""
+    md = []
+    methods = [a for a in algos if a in {r.algo for r in dense_runs}]
+    dense_rows = {row_label(*p) for r in dense_runs if (p := classify(r.dataset, r.config.get("env")))}
+    in_rows = lambda runs, bench: [r for r in runs if (p := classify(r.dataset, r.config.get("env")))  # noqa: E731
+                                   and p[0] == bench and row_label(*p) in dense_rows]
+    for bench, (title, unit, scale) in BENCHMARKS.items():
+        lines = []
+        for mode, mode_runs in (("sparse", in_rows(paper_runs, bench)), ("dense", in_rows(dense_runs, bench))):
+            datasets = sorted({r.dataset for r in mode_runs})
+            per_algo = {a: sc for a in algos if (sc := benchmark_scores(mode_runs, a, datasets)) is not None}
+            per_algo = {a: sc for a, sc in per_algo.items() if a in methods}
+            if not per_algo:
+                continue
+            with_ci = {a: sc.matrix("final", scale) for a, sc in per_algo.items() if len(sc.runs) >= 2}
+            points, cis = interval_estimates(with_ci, iqm, reps, seed)
+            cells = [estimate(float(points[a][0]), cis[a][:, 0]) if a in points
+                     else estimate(float(iqm(per_algo[a].matrix("final", scale))[0])) if a in per_algo else "—"
+                     for a in methods]
+            poi = "—"
+            if "dt" in per_algo and "fbc" in per_algo:
+                common = [d for d in per_algo["dt"].datasets if d in per_algo["fbc"].datasets]
+                sx, sy = benchmark_scores(mode_runs, "dt", common), benchmark_scores(mode_runs, "fbc", common)
+                mx, my = sx.matrix("final", scale), sy.matrix("final", scale)
+                if min(len(sx.runs), len(sy.runs)) >= 2:
+                    point, ci = interval_estimates({"p": [mx, my]}, probability_of_improvement, reps, seed)
+                    poi = estimate(float(np.squeeze(point["p"])), np.ravel(ci["p"]))
+                else:
+                    poi = estimate(probability_of_improvement(mx, my))
+                poi += f" ({len(common)} datasets)"
+            seeds = min(len(sc.runs) for sc in per_algo.values())
+            lines.append(f"| {mode} | {len(datasets)} × {seeds} | " + " | ".join(cells) + f" | {poi} |")
+        if lines:
+            md += [f"Aggregates on {title} (final {unit}; 95% CIs where every dataset has 2 seeds or more, "
+                   f"{reps} bootstrap repetitions, seed {seed}; the sparse runs of the datasets that have dense ones):", "",
+                   "| Rewards | Datasets × seeds | " + " | ".join(f"IQM {a.upper()}" for a in methods) + " | P(DT > FBC) |",
+                   "|---|---|" + "---|" * (len(methods) + 1)] + lines + [""]
+    return md
+
+
+def plot_ablation(cells, rows, options, out: Path, name: str) -> list[Path]:
+    """Final score against the swept value (top percent, data fraction, or K), one figure per dataset,
+    a line per method (and, for K, with and without returns): mean over seeds, band 1.96 × std / √n."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x_option = {"top_percent": "top_percent", "data_fraction": "data_fraction"}.get(options[0], "context_len")
+    xlabel = {"top_percent": "top percent of trajectories kept", "data_fraction": "percent of the trajectories",
+              "context_len": "context length K"}[x_option]
+    scale = 100.0 if x_option == "data_fraction" else 1.0
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for row in rows:
+        series = {}  # (algo, other option values) -> {x: scores}
+        for (r, a, v), scores in cells.items():
+            values = dict(zip(options, v))
+            if r == row and scores:
+                rest = tuple((o, values[o]) for o in options if o != x_option)
+                series.setdefault((a, rest), {})[values[x_option] * scale] = scores
+        if not any(len(xs) > 1 for xs in series.values()):
+            continue  # nothing swept on this dataset yet
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for i, ((a, rest), xs) in enumerate(sorted(series.items(), key=lambda kv: (kv[0][0], str(kv[0][1])))):
+            x = np.array(sorted(xs))
+            mean = np.array([np.mean(xs[k]) for k in x])
+            n = np.array([len(xs[k]) for k in x])
+            half = np.array([1.96 * np.std(xs[k], ddof=1) / math.sqrt(len(xs[k])) if len(xs[k]) > 1 else 0.0 for k in x])
+            label = setting_label(a, tuple(o for o, _ in rest), dict(rest)) + (f" (n={n.min()}–{n.max()})" if n.min() != n.max() else f" (n={n[0]})")
+            color = COLORS.get(a, f"C{i}")  # the method's color; without returns dashed
+            ax.plot(x, mean, marker="o", ms=3, label=label, color=color, ls="-" if dict(rest).get("condition_on_return", True) else "--")
+            ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.2, lw=0)
+        ax.set_xscale("log")
+        ticks = sorted({k for xs in series.values() for k in xs})
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.minorticks_off()
+        ax.set(title=row.strip("`"), xlabel=xlabel, ylabel="final score")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = out / f"{name}__{re.sub(r'[^a-z0-9]+', '_', row.lower()).strip('_')}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, seed: int, plots: bool = True) -> list[str]:
+    """Per ablation: final score (mean ± std over finished seeds) per dataset and (method, setting), the
+    paper's setting included, in the paper's per-benchmark table layout; plots of score against the
+    swept value; the dense section's aggregate CIs; and one sentence computed from the numbers."""
     md = []
     for title, options in ABLATIONS.items():
         mine = [r for r in ablation_runs if {k for k, _ in r.setting} <= set(options)]
         if not mine:
             continue
         ablated = {r.algo for r in mine}
-        runs = mine + [r for r in paper_runs if r.algo in ablated]
-        cells = {}  # (row label, algo, values) -> final scores
-        for r in runs:
-            values = {**PAPER_SETTING, **dict(r.setting)}
-            if "context_len" in options:
-                place = classify(r.dataset, r.config.get("env"))
-                values.setdefault("context_len", r.config.get("context_len") or {"d4rl": 20, "robomimic": 1}.get(place[0] if place else "", None))
-            place = classify(r.dataset, r.config.get("env"))
-            row = row_label(*place) if place else f"`{r.dataset}`"
-            key = (row, r.algo, tuple(values[o] for o in options))
-            cells.setdefault(key, [])
-            if r.finished:
-                cells[key].append(float(r.summary["final_score"]))
-        columns = sorted({(a, v) for _, a, v in cells}, key=lambda c: (algos.index(c[0]) if c[0] in algos else 99, c[1]))
-        rows = sorted({row for row, _, _ in cells})
+        cells, bench_of = ablation_cells(mine + [r for r in paper_runs if r.algo in ablated], options)
+        swept, _ = ablation_cells(mine, options)
+        rows = sorted({row for row, _, _ in swept})  # the datasets the ablation ran on
+        cells = {k: v for k, v in cells.items() if k[0] in rows}
+        order = lambda v: tuple(x != PAPER_SETTING["reward"] for x in v) if options == ("reward",) else v  # noqa: E731
+        columns = sorted({(a, v) for _, a, v in cells}, key=lambda c: (algos.index(c[0]) if c[0] in algos else 99, order(c[1])))
         mean = {k: float(np.mean(v)) for k, v in cells.items() if v}
-        md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n).", "",
-               "| Dataset | " + " | ".join(setting_label(a, options, dict(zip(options, v))) for a, v in columns) + " |",
-               "|---|" + "---|" * len(columns)]
-        for row in rows:
-            out = []
-            for a, v in columns:
-                scores = cells.get((row, a, v), [])
-                out.append(f"{np.mean(scores):.2f} ± {np.std(scores):.2f} (n={len(scores)})" if scores else "—")
-            md.append(f"| {row} | " + " | ".join(out) + " |")
-        md += ["", ablation_sentence(options, rows, columns, mean), ""]
+        extra = None
+        if options == ("reward",):
+            def dt_minus_fbc(row):
+                d = [mean[(row, "dt", (m,))] - mean[(row, "fbc", (m,))] if (row, "dt", (m,)) in mean and (row, "fbc", (m,)) in mean
+                     else None for m in ("sparse", "dense")]
+                return " / ".join("—" if x is None else f"{x:+.2f}" for x in d)
+            extra = ("DT − FBC (sparse / dense)", dt_minus_fbc)
+        md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n).", ""]
+        for bench in ("d4rl", "robomimic", "other"):
+            bench_rows = [row for row in rows if bench_of[row] == bench]
+            if bench_rows:
+                md += ([f"{BENCHMARKS[bench][0] if bench in BENCHMARKS else 'Other datasets'}:", ""]
+                       + ablation_table(cells, bench_rows, columns, options, extra) + [""])
+        if options == ("reward",):
+            md += dense_aggregates(paper_runs, [r for r in mine if r.setting], algos, reps, seed)
+        md += [ablation_sentence(options, rows, columns, mean), ""]
+        if plots and options != ("reward",):
+            name = {"top_percent": "filter", "data_fraction": "data_size"}.get(options[0], "conditioning")
+            pngs = plot_ablation(cells, rows, options, out / "ablations", name)
+            md += [f"![{p.stem}](ablations/{p.name})" for p in pngs] + ([""] if pngs else [])
     return md
 
 
@@ -995,7 +1134,8 @@ def main(args: Args) -> str:
 
     if ablation_runs:
         md += ["## Ablations", "", "Runs of benchmark.sh's ablation profiles (by their config.json), beside the "
-               "paper-setting runs of the same methods.", ""] + ablation_section(runs, ablation_runs, algos)
+               "paper-setting runs of the same methods.", ""] + ablation_section(
+                   runs, ablation_runs, algos, out, args.bootstrap_reps, args.bootstrap_seed, args.curves)
 
     costs = cost_rows(runs, algos)
     if costs:

@@ -181,6 +181,39 @@ def test_ablation_runs_stay_out_of_the_paper_tables_and_get_their_sections(tmp_p
     assert "| Hopper - Medium |" in ablations and "FBC top 1%" in ablations
 
 
+def test_ablation_sections_have_the_paper_layout_plots_and_the_dense_aggregates(tmp_path):
+    """Per benchmark a row per dataset and an average row; DT − FBC per dataset and reward mode; the
+    dense rows' IQM and P(DT > FBC) with bootstrap CIs; a score-vs-setting PNG per swept dataset."""
+    root = tmp_path / "runs"
+    for seed in (0, 1):
+        for dataset, shift in (("hopper-medium", 0.0), ("walker2d-medium", 10.0)):
+            make_run(root, "fbc", dataset, seed, 60.0 + shift + seed)
+            make_run(root, "dt", dataset, seed, 50.0 + shift + seed)
+            make_setting_run(root, "fbc", dataset, seed, 70.0 + shift + seed, reward="dense")
+            make_setting_run(root, "dt", dataset, seed, 80.0 + shift + seed, reward="dense")
+            make_setting_run(root, "dt", dataset, seed, 30.0 + shift, context_len=5)
+        make_setting_run(root, "fbc", "hopper-medium", seed, 40.0 + seed, top_percent=1.0)  # one dataset swept
+        make_setting_run(root, "fdt", "hopper-medium", seed, 45.0, top_percent=1.0)
+        make_setting_run(root, "fdt", "hopper-medium", seed, 55.0 - seed, top_percent=50.0)
+    out = tmp_path / "out"
+    md = report.main(report.Args(runs=str(root), out=str(out), bootstrap_reps=200, expected_seeds=2))
+    dense = md.split("### Dense vs sparse rewards")[1].split("###")[0]
+    assert ("| Dataset | DT sparse | DT dense | FBC sparse | FBC dense | DT − FBC (sparse / dense) |") in dense
+    assert "| Hopper - Medium | 50.50 ± 0.50 (n=2) | 80.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 70.50 ± 0.50 (n=2) | -10.00 / +10.00 |" in dense
+    assert "| Average | 55.50 | 85.50 | 65.50 | 75.50 | |" in dense
+    assert "| sparse | 2 × 2 | 0.55 [0.55, 0.56] | 0.66 [0.65, 0.66] | 0.00 [0.00, 0.00] (2 datasets) |" in dense
+    assert "| dense | 2 × 2 | 0.85 [0.85, 0.86] | 0.76 [0.75, 0.76] | 1.00 [1.00, 1.00] (2 datasets) |" in dense
+    assert "positive on 2 of 2 datasets with dense rewards, and on 0 of 2 with sparse ones" in dense
+    filt = md.split("### How much to filter (top percent)")[1].split("###")[0]
+    assert "Walker" not in filt  # only the datasets the sweep ran on
+    assert "| Hopper - Medium | 40.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 45.00 ± 0.00 (n=2) | 54.50 ± 0.50 (n=2) |" in filt
+    assert "![filter__hopper_medium](ablations/filter__hopper_medium.png)" in filt
+    cond = md.split("### Return conditioning and context length")[1].split("###")[0]
+    assert "| Average | 35.00 | 55.50 |" in cond  # K = 5 against the paper's K = 20, both datasets
+    names = {p.name for p in (out / "ablations").glob("*.png")}
+    assert names == {"filter__hopper_medium.png", "conditioning__hopper_medium.png", "conditioning__walker_medium.png"}
+
+
 def test_no_ablation_section_without_ablation_runs(text):
     md, _, _ = text
     assert "## Ablations" not in md
