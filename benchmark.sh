@@ -95,7 +95,7 @@ settings() {  # profile dataset -> one line per setting the profile sweeps: "<na
         filter)       for p in 1 2 5 10 25 50 100; do [ $p = 10 ] && echo "-" || echo "top$p --top-percent $p"; done ;;
         conditioning) for k in 1 5 20; do
                           [ $k = $paper_k ] && echo "-" || echo "k$k --context-len $k"
-                          echo "k$k-noreturn --context-len $k --no-condition-on-return"
+                          echo "k$k-noreturn --context-len $k --condition-on-return False"
                       done ;;
         data-size)    for f in 10:0.1 25:0.25 50:0.5; do echo "frac${f%%:*} --data-fraction ${f#*:}"; done; echo "-" ;;
         *)            echo "-" ;;

@@ -13,7 +13,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import numpy as np
 import torch
@@ -70,7 +70,7 @@ class Args:
     """attention heads"""
     dropout: float = 0.1
     """dropout on the embeddings, the attention weights and each residual branch"""
-    condition_on_return: bool = True
+    condition_on_return: Annotated[bool, tyro.conf.FlagConversionOff] = True
     """feed the returns-to-go (a DT); False: (s, a) tokens only, BC over the last K steps"""
     max_ep_len: int = 1000
     """rows of the learned timestep embedding; a timestep past the training data's longest trajectory

@@ -243,7 +243,7 @@ D4RL_SETS = [d for d in PAPER_DATASETS if not d.endswith("-mg")]
 def conditioning_settings(dataset):  # K = 1, 5, 20 with and without returns; with returns at the paper's K is "-"
     paper_k = 1 if dataset.startswith(("lift", "can")) else 20
     return {**{("-" if k == paper_k else f"k{k}"): ([] if k == paper_k else ["--context-len", str(k)]) for k in (1, 5, 20)},
-            **{f"k{k}-noreturn": ["--context-len", str(k), "--no-condition-on-return"] for k in (1, 5, 20)}}
+            **{f"k{k}-noreturn": ["--context-len", str(k), "--condition-on-return", "False"] for k in (1, 5, 20)}}
 
 
 @pytest.mark.parametrize("profile, algos, datasets, settings", [
