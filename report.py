@@ -593,15 +593,19 @@ def plot_curves(runs, algos, out: Path, expected: int) -> list[Path]:
                     ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.2, lw=0)
                 drawn = True
             if drawn:
-                ax.set(title=title, xlabel=xlabel, ylabel=ylabel)
-                ax.grid(alpha=0.3)
-                ax.legend(fontsize=8)
-                fig.tight_layout()
-                path = out / f"{dataset}{suffix}.png"
-                fig.savefig(path, dpi=120)
-                written.append(path)
+                written.append(save_plot(fig, ax, out / f"{dataset}{suffix}.png", title=title, xlabel=xlabel, ylabel=ylabel))
             plt.close(fig)
     return written
+
+
+def save_plot(fig, ax, path: Path, legend_size: int = 8, **labels) -> Path:
+    """The report's line plots' finish: title and axis labels, grid, legend; written to `path`."""
+    ax.set(**labels)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_size)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
 
 
 # ---------------------------------------------------------------------------------------------
@@ -978,14 +982,9 @@ def plot_ablation(cells, rows, options, out: Path, name: str) -> list[Path]:
         ticks = sorted({k for xs in series.values() for k in xs})
         ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
         ax.minorticks_off()
-        ax.set(title=row.strip("`"), xlabel=xlabel, ylabel="final score")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-        fig.tight_layout()
         path = out / f"{name}__{re.sub(r'[^a-z0-9]+', '_', row.lower()).strip('_')}.png"
-        fig.savefig(path, dpi=110)
+        written.append(save_plot(fig, ax, path, legend_size=7, title=row.strip("`"), xlabel=xlabel, ylabel="final score"))
         plt.close(fig)
-        written.append(path)
     return written
 
 
