@@ -864,11 +864,11 @@ ABLATIONS = {  # section title -> the options it varies
 def setting_label(algo: str, options: tuple, values: dict) -> str:
     labels = {"reward": lambda v: str(v), "top_percent": lambda v: f"top {v:g}%", "data_fraction": lambda v: f"{100 * v:g}%",
               "condition_on_return": lambda v: "R̂" if v else "no R̂", "context_len": lambda v: f"K={v}"}
-    return f"{algo.upper()} " + " ".join(labels[option](values[option]) for option in options)
+    return " ".join([algo.upper()] + [labels[option](values[option]) for option in options])
 
 
 def ablation_cells(runs, options) -> tuple[dict, dict]:
-    """(row label, algo, values of `options`) -> the final scores of the finished runs there, and
+    """(row label, algo, values of `options`) -> {seed: final score} of the finished runs there, and
     row label -> its benchmark ("d4rl", "robomimic", or "other")."""
     cells, bench_of = {}, {}
     for r in runs:
@@ -878,25 +878,38 @@ def ablation_cells(runs, options) -> tuple[dict, dict]:
             values.setdefault("context_len", r.config.get("context_len") or {"d4rl": 20, "robomimic": 1}.get(place[0] if place else "", None))
         row = row_label(*place) if place else f"`{r.dataset}`"
         bench_of[row] = place[0] if place else "other"
-        scores = cells.setdefault((row, r.algo, tuple(values[o] for o in options)), [])
+        scores = cells.setdefault((row, r.algo, tuple(values[o] for o in options)), {})
         if r.finished:
-            scores.append(float(r.summary["final_score"]))
+            scores[r.seed] = float(r.summary["final_score"])
     return cells, bench_of
+
+
+def paired_means(cells, keys) -> Optional[list]:
+    """Each cell's mean over the seeds that all of `keys` have (like for like: the same data draws and
+    initial weights), or None when they share no seed."""
+    seeds = set.intersection(*(set(cells.get(k, {})) for k in keys))
+    return [float(np.mean([cells[k][s] for s in sorted(seeds)])) for k in keys] if seeds else None
+
+
+def paired_diff(cells, x, y) -> Optional[float]:
+    """Mean of cell x − cell y over their common seeds, or None."""
+    means = paired_means(cells, [x, y])
+    return means[0] - means[1] if means else None
 
 
 def ablation_table(cells, rows, columns, options, extra=None) -> list[str]:
     """One benchmark's rows (the paper's table layout: a row per dataset, then their average) and a
     column per (method, setting); `extra`: (header, row -> cell) for one more column."""
-    fmt_scores = lambda v: f"{np.mean(v):.2f} ± {np.std(v):.2f} (n={len(v)})" if v else "—"  # noqa: E731
+    fmt_scores = lambda v: f"{np.mean(list(v.values())):.2f} ± {np.std(list(v.values())):.2f} (n={len(v)})" if v else "—"  # noqa: E731
     md = ["| Dataset | " + " | ".join(setting_label(a, options, dict(zip(options, v))) for a, v in columns)
           + (f" | {extra[0]}" if extra else "") + " |", "|---|" + "---|" * (len(columns) + bool(extra))]
     for row in rows:
-        md.append(f"| {row} | " + " | ".join(fmt_scores(cells.get((row, a, v), [])) for a, v in columns)
+        md.append(f"| {row} | " + " | ".join(fmt_scores(cells.get((row, a, v), {})) for a, v in columns)
                   + (f" | {extra[1](row)}" if extra else "") + " |")
     if len(rows) > 1:
         average = []
         for a, v in columns:
-            means = [np.mean(cells[(row, a, v)]) for row in rows if cells.get((row, a, v))]
+            means = [np.mean(list(cells[(row, a, v)].values())) for row in rows if cells.get((row, a, v))]
             average.append("—" if not means else f"{np.mean(means):.2f}" + (f" ({len(means)}/{len(rows)} sets)" if len(means) < len(rows) else ""))
         md.append("| Average | " + " | ".join(average) + (" |" if not extra else " | |"))
     return md
@@ -965,7 +978,7 @@ def plot_ablation(cells, rows, options, out: Path, name: str) -> list[Path]:
             values = dict(zip(options, v))
             if r == row and scores:
                 rest = tuple((o, values[o]) for o in options if o != x_option)
-                series.setdefault((a, rest), {})[values[x_option] * scale] = scores
+                series.setdefault((a, rest), {})[values[x_option] * scale] = list(scores.values())
         if not any(len(xs) > 1 for xs in series.values()):
             continue  # nothing swept on this dataset yet
         fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -1004,15 +1017,14 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
         cells = {k: v for k, v in cells.items() if k[0] in rows}
         order = lambda v: tuple(x != PAPER_SETTING["reward"] for x in v) if options == ("reward",) else v  # noqa: E731
         columns = sorted({(a, v) for _, a, v in cells}, key=lambda c: (algos.index(c[0]) if c[0] in algos else 99, order(c[1])))
-        mean = {k: float(np.mean(v)) for k, v in cells.items() if v}
         extra = None
         if options == ("reward",):
             def dt_minus_fbc(row):
-                d = [mean[(row, "dt", (m,))] - mean[(row, "fbc", (m,))] if (row, "dt", (m,)) in mean and (row, "fbc", (m,)) in mean
-                     else None for m in ("sparse", "dense")]
+                d = [paired_diff(cells, (row, "dt", (m,)), (row, "fbc", (m,))) for m in ("sparse", "dense")]
                 return " / ".join("—" if x is None else f"{x:+.2f}" for x in d)
             extra = ("DT − FBC (sparse / dense)", dt_minus_fbc)
-        md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n).", ""]
+        md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n). Differences and the best "
+               "setting below compare cells on the seeds they share.", ""]
         for bench in ("d4rl", "robomimic", "other"):
             bench_rows = [row for row in rows if bench_of[row] == bench]
             if bench_rows:
@@ -1020,7 +1032,7 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
                        + ablation_table(cells, bench_rows, columns, options, extra) + [""])
         if options == ("reward",):
             md += dense_aggregates(paper_runs, [r for r in mine if r.setting], algos, reps, seed)
-        md += [ablation_sentence(options, rows, columns, mean), ""]
+        md += [ablation_sentence(options, rows, columns, cells), ""]
         if plots and options != ("reward",):
             name = {"top_percent": "filter", "data_fraction": "data_size"}.get(options[0], "conditioning")
             pngs = plot_ablation(cells, rows, options, out / "ablations", name)
@@ -1028,10 +1040,10 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
     return md
 
 
-def ablation_sentence(options, rows, columns, mean) -> str:
-    """What the ablation's table shows, in one sentence computed from its means."""
+def ablation_sentence(options, rows, columns, cells) -> str:
+    """What the ablation's table shows, in one sentence computed from its cells, paired by seed."""
     def diff(row, a, va, b, vb):
-        return mean[(row, a, va)] - mean[(row, b, vb)] if (row, a, va) in mean and (row, b, vb) in mean else None
+        return paired_diff(cells, (row, a, va), (row, b, vb))
 
     if options == ("reward",):
         counts = {}
@@ -1047,9 +1059,10 @@ def ablation_sentence(options, rows, columns, mean) -> str:
         for a in sorted({a for a, _ in columns}):
             best = []
             for row in rows:
-                have = {v[0]: mean[(row, a, v)] for aa, v in columns if aa == a and (row, a, v) in mean}
-                if have:
-                    best.append(f"{row} {max(have, key=have.get):g}%")
+                keys = [(row, a, v) for aa, v in columns if aa == a and cells.get((row, a, v))]
+                means = paired_means(cells, keys) if keys else None
+                if means:
+                    best.append(f"{row} {keys[int(np.argmax(means))][2][0]:g}%")
             parts.append(f"{a.upper()}: {', '.join(best)}")
         return "Best top percent by final score per dataset; " + "; ".join(parts) + "."
     if options == ("condition_on_return", "context_len"):

@@ -214,6 +214,21 @@ def test_ablation_sections_have_the_paper_layout_plots_and_the_dense_aggregates(
     assert names == {"filter__hopper_medium.png", "conditioning__hopper_medium.png", "conditioning__walker_medium.png"}
 
 
+def test_ablation_sentences_compare_settings_on_the_seeds_they_share(tmp_path):
+    """A sweep still running: top 1% has seed 0 only. Against top 10%'s seed 0 it loses (40 < 60),
+    though top 10%'s mean over both its seeds (35) is lower; DT − FBC pairs seeds the same way."""
+    root = tmp_path / "runs"
+    make_run(root, "fbc", "hopper-medium", 0, 60.0)
+    make_run(root, "fbc", "hopper-medium", 1, 10.0)
+    make_setting_run(root, "fbc", "hopper-medium", 0, 40.0, top_percent=1.0)
+    make_run(root, "dt", "hopper-medium", 1, 20.0)  # seed 1 only: paired with FBC's 10
+    make_setting_run(root, "fbc", "hopper-medium", 0, 60.0, reward="dense")
+    make_setting_run(root, "dt", "hopper-medium", 0, 70.0, reward="dense")
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
+    assert "Best top percent by final score per dataset; FBC: Hopper - Medium 10%." in md
+    assert "| Hopper - Medium | 20.00 ± 0.00 (n=1) | 70.00 ± 0.00 (n=1) | 35.00 ± 25.00 (n=2) | 60.00 ± 0.00 (n=1) | +10.00 / +10.00 |" in md
+
+
 def test_no_ablation_section_without_ablation_runs(text):
     md, _, _ = text
     assert "## Ablations" not in md
