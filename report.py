@@ -928,13 +928,12 @@ def dense_aggregates(paper_runs, dense_runs, algos, reps: int, seed: int) -> lis
         lines = []
         for mode, mode_runs in (("sparse", in_rows(paper_runs, bench)), ("dense", in_rows(dense_runs, bench))):
             datasets = sorted({r.dataset for r in mode_runs})
-            per_algo = {a: sc for a in algos if (sc := benchmark_scores(mode_runs, a, datasets)) is not None}
-            per_algo = {a: sc for a, sc in per_algo.items() if a in methods}
+            per_algo = {a: sc for a in methods if (sc := benchmark_scores(mode_runs, a, datasets)) is not None}
             if not per_algo:
                 continue
             with_ci = {a: sc.matrix("final", scale) for a, sc in per_algo.items() if len(sc.runs) >= 2}
             points, cis = interval_estimates(with_ci, iqm, reps, seed)
-            cells = [estimate(float(points[a][0]), cis[a][:, 0]) if a in points
+            cells = [estimate(float(points[a][0]), cis[a][:, 0]) if a in points  # no CI with one seed
                      else estimate(float(iqm(per_algo[a].matrix("final", scale))[0])) if a in per_algo else "—"
                      for a in methods]
             poi = "—"
