@@ -965,7 +965,7 @@ def plot_ablation(cells, rows, options, out: Path, name: str) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    x_option = {"top_percent": "top_percent", "data_fraction": "data_fraction"}.get(options[0], "context_len")
+    x_option = options[-1]  # top_percent, data_fraction, or context_len (beside condition_on_return)
     xlabel = {"top_percent": "top percent of trajectories kept", "data_fraction": "percent of the trajectories",
               "context_len": "context length K"}[x_option]
     scale = 100.0 if x_option == "data_fraction" else 1.0
