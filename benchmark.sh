@@ -214,6 +214,8 @@ for d in "${DATASET_LIST[@]}"; do
     else
         [[ "$REGISTERED" == *" $name "* ]] || die "unknown dataset '$d': a registered name ($(echo $PAPER_DATASETS)) or an .hdf5 path"
     fi
+    [ "$SWEEP" = filter ] && is_robosuite "$name" && \
+        die "the filter profile sweeps --top-percent, which is for D4RL data (on $name FBC and FDT keep the successful trajectories): leave $d out"
 done
 
 export PYTHONUNBUFFERED="${PYTHONUNBUFFERED:-1}"  # logs are live, and complete when a run is killed

@@ -30,7 +30,7 @@ class Args:
     dataset: str = "hopper-medium-replay"
     """registered dataset name (see README) or a path to a local .hdf5 file"""
     top_percent: float = 10.0
-    """D4RL: keep the trajectories whose final return is in this top percentage"""
+    """D4RL: keep the trajectories whose final return is in this top percentage (robomimic: the successful ones)"""
     env: Optional[str] = None
     """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
     reward: Literal["sparse", "dense"] = "sparse"
@@ -89,6 +89,9 @@ def keep_best_trajectories(data, top_percent):
     """Boolean mask over trajectories: the successful ones (robomimic), or those whose final return
     is at least the k-th largest, k = ceil(top_percent% of the trajectories) >= 1 (D4RL; ties kept)."""
     if data.benchmark == "robomimic":
+        if top_percent != Args.top_percent:  # robomimic's filter is success, not a percentile of returns
+            raise common.DatasetError(f"--top-percent is for D4RL data; on {data.name} the successful trajectories "
+                                      "are kept: leave --top-percent out")
         if not (data.traj_returns > 0).any():
             raise common.DatasetError(f"{data.name} has no successful trajectory to keep")
         return data.traj_returns > 0

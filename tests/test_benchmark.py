@@ -127,6 +127,7 @@ def test_dry_run_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
     (["--seeds", "one"], "seeds must be integers"),
     (["--jobs", "0"], "JOBS must be a positive integer"),
     (["--profile", "fast"], "unknown profile 'fast'"),
+    (["--profile", "filter-quick", "--datasets", "hopper-medium lift-mg"], "sweeps --top-percent, which is for D4RL"),
 ])
 def test_bad_choices_are_refused_before_anything_runs(tmp_path, args, message):
     proc = bench("--dry-run", *args, cwd=tmp_path)

@@ -423,7 +423,7 @@ def test_fdt_is_dt_plus_the_fbc_filter():
     start = fbc_src.index("def keep_best_trajectories")
     pieces = [
         fbc_src[start : fbc_src.index("\n\n\n", start) + 3],
-        '    top_percent: float = 10.0\n    """D4RL: keep the trajectories whose final return is in this top percentage"""\n',
+        '    top_percent: float = 10.0\n    """D4RL: keep the trajectories whose final return is in this top percentage (robomimic: the successful ones)"""\n',
         "    data = data.select(keep_best_trajectories(data, args.top_percent))\n"
         '    print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")\n',
     ]
