@@ -439,6 +439,9 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
     _check_finite(path, observations=obs, actions=actions, next_observations=next_obs,
                   rewards=np.concatenate(parts["rewards"]))
     successes = np.array([(r >= 1 - 1e-4).any() for r in parts["rewards"]])  # robosuite scales success to 1.0
+    if reward == "dense" and all(np.isin(r, (0.0, 1.0)).all() for r in parts["rewards"]):
+        raise DatasetError(f"{path}: every reward is 0 or 1, a sparse file; --reward dense needs robomimic's shaped "
+                           "rewards (the low_dim_dense files: lift-mg-dense, can-mg-dense)")
     # the evaluation env pays what the training rewards are: success only, or robosuite's shaped reward
     env_args["env_kwargs"]["reward_shaping"] = reward == "dense"
     rewards = (sparse_success_rewards(successes, starts, lengths, len(obs)) if reward == "sparse"

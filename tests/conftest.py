@@ -4,6 +4,8 @@
   (17 trajectories ending in terminals or timeouts, then a trailing partial one). Session-scoped.
 - `robomimic_file`: Path of `lift_tiny.hdf5`, robomimic v1.5 layout, stepped in robosuite Lift
   (6 demos x 15 steps; demos 1, 3, 4, 5 successful, some with reward back to 0). Session-scoped.
+- `robomimic_dense_file`: the same layout and successes, with shaped rewards in [0, 0.5) on the
+  other steps (a low_dim_dense file). Session-scoped.
 - `http_server`: a real HTTP server on 127.0.0.1 serving `http_server.root` (a fresh folder
   per test), honouring `Range: bytes=N-`; `http_server.mode` switches it to "normal",
   "drop" (announce the full Content-Length, send `drop_after` bytes, close), "stall" (the same,
@@ -38,6 +40,11 @@ def d4rl_file(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def robomimic_file(tmp_path_factory) -> Path:
     return make_lift_file(tmp_path_factory.mktemp("robomimic") / "lift_tiny.hdf5")
+
+
+@pytest.fixture(scope="session")
+def robomimic_dense_file(tmp_path_factory) -> Path:
+    return make_lift_file(tmp_path_factory.mktemp("robomimic_dense") / "lift_dense_tiny.hdf5", shaped=True)
 
 
 # ---------------------------------------------------------------------------------------------

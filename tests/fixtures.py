@@ -208,12 +208,14 @@ def make_hopper_file(path: Path, seed: int = 0, partial_steps: int = 40) -> Path
 LIFT_SUCCESS = {1: [7], 3: [5, 6, 7], 4: [14], 5: [9]}  # demo -> steps whose reward is 1 (0 after)
 
 
-def make_lift_file(path: Path, num_demos: int = 6, steps: int = 15, seed: int = 0, successes=None) -> Path:
+def make_lift_file(path: Path, num_demos: int = 6, steps: int = 15, seed: int = 0, successes=None,
+                   shaped: bool = False) -> Path:
     """A robomimic-layout file of robosuite Lift rollouts under random arm actions.
 
     The observations are robosuite's own (so make_robomimic_env's checks pass); success is
-    marked by hand: reward (and done) 1 on the steps in `successes[demo]`, 0 elsewhere, so a
-    successful demo's reward can go back to 0 after its success.
+    marked by hand: reward (and done) 1 on the steps in `successes[demo]`, 0 elsewhere (`shaped`:
+    a draw in [0, 0.5) there, as a low_dim_dense file's shaped rewards), so a successful demo's
+    reward can go back below 1 after its success.
     """
     import common
 
@@ -237,14 +239,14 @@ def make_lift_file(path: Path, num_demos: int = 6, steps: int = 15, seed: int = 
             obs, _, _, _ = raw.step(action)
             trail.append(obs)
             actions.append(action)
-        rewards = np.zeros(steps, dtype=np.float32)
+        rewards = rng.uniform(0.0, 0.5, steps).astype(np.float32) if shaped else np.zeros(steps, dtype=np.float32)
         rewards[successes.get(d, [])] = 1.0
         demos.append(dict(
             obs={k: np.stack([o[v] for o in trail[:-1]]).astype(np.float32) for k, v in keys.items()},
             next_obs={k: np.stack([o[v] for o in trail[1:]]).astype(np.float32) for k, v in keys.items()},
             actions=np.asarray(actions, dtype=np.float32),
             rewards=rewards,
-            dones=(rewards > 0).astype(np.int64),
+            dones=(rewards == 1.0).astype(np.int64),
         ))
     env.close()
     return write_robomimic(path, demos, LIFT_ENV_ARGS_JSON)

@@ -17,7 +17,7 @@ from test_bc import tiny
 from test_dt import RecordInputs, make_model, random_inputs, read_evals, tiny_args, weights
 
 
-def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, robomimic_file):
+def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, robomimic_dense_file, robomimic_file):
     with h5py.File(d4rl_file, "r") as f:
         file_rewards = f["rewards"][()]
     sparse, dense = common.load_dataset(str(d4rl_file)), common.load_dataset(str(d4rl_file), reward="dense")
@@ -25,12 +25,16 @@ def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, ro
     np.testing.assert_array_equal(dense.rewards, file_rewards.astype(np.float64))
     np.testing.assert_array_equal(sparse.rewards, common.sparsify(file_rewards, sparse.traj_starts, sparse.traj_lengths))
     np.testing.assert_array_equal(dense.traj_returns, sparse.traj_returns)  # the filter ranks by the same returns
-    with h5py.File(robomimic_file, "r") as f:
+    with h5py.File(robomimic_dense_file, "r") as f:
         demos = sorted(f["data"].keys(), key=lambda d: int(d.split("_")[1]))
         file_rewards = np.concatenate([f["data"][d]["rewards"][()] for d in demos])
-    robo_dense = common.load_dataset(str(robomimic_file), reward="dense")
+    robo_dense = common.load_dataset(str(robomimic_dense_file), reward="dense")
     np.testing.assert_array_equal(robo_dense.rewards, file_rewards.astype(np.float64))
-    np.testing.assert_array_equal(robo_dense.traj_returns, common.load_dataset(str(robomimic_file)).traj_returns)
+    robo_sparse = common.load_dataset(str(robomimic_dense_file))
+    np.testing.assert_array_equal(robo_dense.traj_returns, robo_sparse.traj_returns)  # success, in both modes
+    np.testing.assert_array_equal(robo_sparse.rewards, common.load_dataset(str(robomimic_file)).rewards)
+    with pytest.raises(common.DatasetError, match="every reward is 0 or 1, a sparse file"):
+        common.load_dataset(str(robomimic_file), reward="dense")  # dense mode on a sparse file means nothing
     with pytest.raises(common.DatasetError, match="--reward must be one of sparse, dense"):
         common.load_dataset(str(d4rl_file), reward="shaped")
 
@@ -47,10 +51,10 @@ class RecordRewards(gym.Wrapper):
 
 
 @pytest.mark.parametrize("reward", ["sparse", "dense"])
-def test_robosuite_pays_the_reward_mode_and_dts_target_drops_by_it(robomimic_file, reward):
+def test_robosuite_pays_the_reward_mode_and_dts_target_drops_by_it(robomimic_file, robomimic_dense_file, reward):
     """The real Lift env of a robomimic set pays what the training rewards were (success only, or
     robosuite's shaped reward for --reward dense), and DT's target drops by each reward it pays."""
-    data = common.load_dataset(str(robomimic_file), reward=reward)
+    data = common.load_dataset(str(robomimic_dense_file if reward == "dense" else robomimic_file), reward=reward)
     assert data.make_env(check=False).dense == (reward == "dense")  # the dataset's own eval env
     env = RecordRewards(common.RobosuiteEnv(data.env_args, horizon=12))  # the same env, a short episode
     model = RecordInputs()
@@ -136,13 +140,13 @@ def test_a_data_fraction_keeps_whole_trajectories_the_same_for_every_algorithm(d
         common.load_dataset(str(d4rl_file), data_fraction=1.5)
 
 
-def test_dense_robomimic_dt_targets_the_best_demo_return(robomimic_file, tmp_path):
+def test_dense_robomimic_dt_targets_the_best_demo_return(robomimic_dense_file, tmp_path):
     """Shaped robomimic returns have no published target: DT aims at the data's best trajectory
     return, which also scales the returns-to-go into [0, 1]."""
-    data = common.load_dataset(str(robomimic_file), reward="dense")
+    data = common.load_dataset(str(robomimic_dense_file), reward="dense")
     best = max(data.rewards[s:s + n].sum() for s, n in zip(data.traj_starts, data.traj_lengths))
     assert best > 1  # more than a success's 1: the test can tell the two defaults apart
-    summary = dt.main(tiny_args(dt, robomimic_file, tmp_path / "run", reward="dense", epochs=1,
+    summary = dt.main(tiny_args(dt, robomimic_dense_file, tmp_path / "run", reward="dense", epochs=1,
                                 eval_episodes=1, final_eval_episodes=1, eval_envs=1))
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert summary["target_return"] == [best] and config["rtg_scale"] == best

@@ -28,11 +28,13 @@ def bad_files(tmp_path_factory, d4rl_file, robomimic_file):
         "no_success": (make_lift_file(root / "lift_failed.hdf5", successes={}), [], "no successful trajectory"),
         "top_percent": (d4rl_file, ["--top-percent", "150"], "--top-percent must be in (0, 100]"),
         "top_percent_robomimic": (robomimic_file, ["--top-percent", "50"], "the successful trajectories are kept"),
+        "dense_on_sparse": (robomimic_file, ["--reward", "dense"], "a sparse file; --reward dense needs"),
     }
 
 
 # robosuite's check is common.py's, the same for every script: two scripts carry it (a robosuite env takes seconds)
 CASES = [(s, c) for s in SCRIPTS for c in ("nan", "env")] + [("bc", "layout14"), ("dt", "layout14")] + \
+        [("dt", "dense_on_sparse")] + \
         [(s, c) for s in ("fbc", "fdt") for c in ("no_success", "top_percent", "top_percent_robomimic")]
 
 
