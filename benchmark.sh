@@ -19,8 +19,10 @@
 #                                (CUDA_VISIBLE_DEVICES); default: the GPUs nvidia-smi lists when JOBS > 1
 #   SBATCH_ARGS --sbatch-args "" slurm: sbatch options for every task and the report job, after the
 #                                defaults below (so they win): partition, --gres=gpu:1, --account, ...
-#   RUNS      --runs DIR         root of the run folders               (default: runs)
-#   RESULTS   --results DIR      where report.py writes tables/curves  (default: results)
+#   RUNS      --runs DIR         root of the run folders               (default: runs; the quick profiles:
+#                                runs-quick; cost: runs-cost, so budgets never share a run folder)
+#   RESULTS   --results DIR      where report.py writes tables/curves  (default: results, results-quick,
+#                                results-cost, as RUNS)
 #   PROFILE   --profile P        paper (each script's defaults = the paper config), quick, or cost
 #                                (all five algorithms on the quick profile's sets, DT/FDT for 50
 #                                steps: their speed, not their score); --quick is --profile quick.
@@ -147,6 +149,17 @@ while [ $# -gt 0 ]; do
     esac
 done
 
+for arg in "${EXTRA[@]}"; do  # the settings a run folder's name encodes come from the profile, never from after --
+    case "${arg%%=*}" in
+        --reward)      die "--reward after -- would put dense runs in the sparse runs' folders: use --profile dense" ;;
+        --top-percent) die "--top-percent after -- would put its runs in the paper runs' folders: use --profile filter" ;;
+        --context-len|--condition-on-return)
+                       die "${arg%%=*} after -- would put its runs in the paper runs' folders: use --profile conditioning" ;;
+        --data-fraction) die "--data-fraction after -- would put its runs in the paper runs' folders: use --profile data-size" ;;
+        --run-dir)     die "--run-dir after --: benchmark.sh names each run's folder (under --runs)" ;;
+    esac
+done
+
 PROFILE="${PROFILE:-paper}"
 QUICK=0; [ "$PROFILE" = quick ] || [ "$PROFILE" = cost ] || [[ "$PROFILE" == *-quick ]] && QUICK=1
 SWEEP="${PROFILE%-quick}"  # what the profile varies (paper, quick, cost: nothing)
@@ -171,7 +184,12 @@ case "$LAUNCHER" in
            [ "$DRY_RUN" = 1 ] || command -v sbatch > /dev/null || die "--launcher slurm: no sbatch on PATH (run it on a SLURM login node)" ;;
     *) die "unknown launcher '$LAUNCHER' (local or slurm)" ;;
 esac
-RUNS="${RUNS:-runs}" RESULTS="${RESULTS:-results}" PYTHON="${PYTHON:-python}"
+case "$PROFILE" in  # a budget's runs have folders of their own: a paper sweep never skips a quick run as its own
+    quick|*-quick) budget_dirs=-quick ;;
+    cost)          budget_dirs=-cost ;;
+    *)             budget_dirs="" ;;
+esac
+RUNS="${RUNS:-runs$budget_dirs}" RESULTS="${RESULTS:-results$budget_dirs}" PYTHON="${PYTHON:-python}"
 if [ "$LAUNCHER" = slurm ]; then  # tasks and the report job may start in another folder, on another node
     RUNS="$(realpath -m "$RUNS")" RESULTS="$(realpath -m "$RESULTS")"
     [[ "$PYTHON" == */* ]] || PYTHON="$(command -v "$PYTHON")" || die "no $PYTHON on PATH"

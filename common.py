@@ -250,9 +250,7 @@ class OfflineDataset:
 
     def subsample(self, fraction: float, seed: int) -> "OfflineDataset":
         """round(fraction x M) >= 1 whole trajectories drawn without replacement by `seed`, in file order:
-        the same ones for every algorithm at the same seed."""
-        if not 0 < fraction <= 1:
-            raise DatasetError(f"--data-fraction must be in (0, 1], got {fraction}")
+        the same ones for every algorithm at the same seed (`load_dataset` checks the fraction)."""
         if fraction == 1:
             return self
         count = max(1, round(fraction * self.num_trajectories))
@@ -464,6 +462,8 @@ def load_dataset(name_or_path: str, env: str | None = None, reward: str = "spars
     """
     if reward not in REWARD_MODES:
         raise DatasetError(f"--reward must be one of {', '.join(REWARD_MODES)}, got {reward!r}")
+    if not 0 < data_fraction <= 1:  # before a download or a parse
+        raise DatasetError(f"--data-fraction must be in (0, 1], got {data_fraction}")
     is_file = name_or_path.endswith((".hdf5", ".h5")) or Path(name_or_path).expanduser().is_file()
     if not is_file and name_or_path.lower().removesuffix("-v2") not in DATASETS and MINARI_ID.fullmatch(name_or_path):
         return load_minari(name_or_path, reward).subsample(data_fraction, seed)

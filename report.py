@@ -41,7 +41,7 @@ import math
 import os
 import re
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Optional
 
@@ -123,11 +123,13 @@ PAPER_SETTING = {"reward": "sparse", "data_fraction": 1.0, "top_percent": 10.0, 
 
 def run_setting(config: dict, dataset: str) -> tuple:
     """The options of a run's config.json that differ from the paper's (benchmark.sh's ablation
-    profiles vary them); K counts only when it is not the benchmark's default (20 D4RL, 1 robomimic)."""
+    profiles vary them); K counts only when it is not the benchmark's default (1 on robomimic, 20 on
+    D4RL and Minari's locomotion sets; runs whose config predates its "benchmark" go by the name)."""
     setting = [(k, config[k]) for k, paper in PAPER_SETTING.items() if k in config and config[k] != paper]
     k = config.get("context_len")
     place = classify(dataset, config.get("env"))
-    if k is not None and place is not None and k != {"d4rl": 20, "robomimic": 1}[place[0]]:
+    benchmark = config.get("benchmark", place[0] if place else None)
+    if k is not None and benchmark is not None and k != (1 if benchmark == "robomimic" else 20):
         setting.append(("context_len", k))
     return tuple(sorted(setting))
 
@@ -867,17 +869,32 @@ def setting_label(algo: str, options: tuple, values: dict) -> str:
     return " ".join([algo.upper()] + [labels[option](values[option]) for option in options])
 
 
-def ablation_cells(runs, options) -> tuple[dict, dict]:
+def row_dataset(name: str) -> str:
+    """The dataset an ablation row is about: lift-mg-dense is lift-mg with robomimic's shaped rewards."""
+    base = name.removesuffix("-dense")
+    return base if base in REGISTERED else name
+
+
+def ablation_rows(runs) -> dict:
+    """Dataset name -> (row label, benchmark) for the ablation tables: the paper tables' rule, one
+    dataset per row (a registered name first), the rest each in a row of its own under "other"."""
+    rows_of, _, _ = assign_rows([replace(r, dataset=row_dataset(r.dataset)) for r in runs])
+    taken = {name: place for place, name in rows_of.items()}
+    return {r.dataset: ((row_label(*taken[d]), taken[d][0]) if (d := row_dataset(r.dataset)) in taken else (f"`{d}`", "other"))
+            for r in runs}
+
+
+def ablation_cells(runs, options, rows) -> tuple[dict, dict]:
     """(row label, algo, values of `options`) -> {seed: final score} of the finished runs there, and
-    row label -> its benchmark ("d4rl", "robomimic", or "other")."""
+    row label -> its benchmark ("d4rl", "robomimic", or "other"); `rows` is `ablation_rows`'s."""
     cells, bench_of = {}, {}
     for r in runs:
-        place = classify(r.dataset, r.config.get("env"))
+        row, bench = rows[r.dataset]
+        bench_of[row] = bench
         values = {**PAPER_SETTING, **dict(r.setting)}
-        if "context_len" in options:
-            values.setdefault("context_len", r.config.get("context_len") or {"d4rl": 20, "robomimic": 1}.get(place[0] if place else "", None))
-        row = row_label(*place) if place else f"`{r.dataset}`"
-        bench_of[row] = place[0] if place else "other"
+        if "context_len" in options:  # the run's K, or (an older config) its benchmark's default
+            values.setdefault("context_len", r.config.get("context_len")
+                              or (1 if r.config.get("benchmark", bench) == "robomimic" else 20))
         scores = cells.setdefault((row, r.algo, tuple(values[o] for o in options)), {})
         if r.finished:
             scores[r.seed] = float(r.summary["final_score"])
@@ -1004,14 +1021,14 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
     """Per ablation: final score (mean ± std over finished seeds) per dataset and (method, setting), the
     paper's setting included, in the paper's per-benchmark table layout; plots of score against the
     swept value; the dense section's aggregate CIs; and one sentence computed from the numbers."""
-    md = []
+    md, rows_of = [], ablation_rows(paper_runs + ablation_runs)
     for title, options in ABLATIONS.items():
         mine = [r for r in ablation_runs if {k for k, _ in r.setting} <= set(options)]
         if not mine:
             continue
         ablated = {r.algo for r in mine}
-        cells, bench_of = ablation_cells(mine + [r for r in paper_runs if r.algo in ablated], options)
-        swept, _ = ablation_cells(mine, options)
+        cells, bench_of = ablation_cells(mine + [r for r in paper_runs if r.algo in ablated], options, rows_of)
+        swept, _ = ablation_cells(mine, options, rows_of)
         rows = sorted({row for row, _, _ in swept})  # the datasets the ablation ran on
         cells = {k: v for k, v in cells.items() if k[0] in rows}
         order = lambda v: tuple(x != PAPER_SETTING["reward"] for x in v) if options == ("reward",) else v  # noqa: E731
@@ -1024,6 +1041,7 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
             extra = ("DT − FBC (sparse / dense)", dt_minus_fbc)
         md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n). Differences and the best "
                "setting below compare cells on the seeds they share.", ""]
+        md += mixed_budgets([r for r in mine + paper_runs if r.algo in ablated and rows_of[r.dataset][0] in rows])
         for bench in ("d4rl", "robomimic", "other"):
             bench_rows = [row for row in rows if bench_of[row] == bench]
             if bench_rows:
@@ -1037,6 +1055,21 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
             pngs = plot_ablation(cells, rows, options, out / "ablations", name)
             md += [f"![{p.stem}](ablations/{p.name})" for p in pngs] + ([""] if pngs else [])
     return md
+
+
+def mixed_budgets(runs) -> list[str]:
+    """A warning when a method's runs in an ablation had more than one budget (a quick sweep's runs
+    beside a paper sweep's in one folder), so its settings differ in more than the setting."""
+    budgets = {}
+    for r in runs:
+        if r.finished and (b := run_budget(r)) is not None:
+            budgets.setdefault(r.algo, set()).add(b[:2])  # K is a setting of its own (the conditioning sweep)
+    mixed = {a: sorted(b) for a, b in sorted(budgets.items()) if len(b) > 1}
+    if not mixed:
+        return []
+    parts = [f"{a.upper()} " + " and ".join(f"{steps:,} steps × batch {batch}" for steps, batch in b) for a, b in mixed.items()]
+    return [f"**Mixed budgets**: {'; '.join(parts)}. These settings differ in their budget too; give each budget "
+            "its own runs folder (benchmark.sh's defaults do).", ""]
 
 
 def ablation_sentence(options, rows, columns, cells) -> str:

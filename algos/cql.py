@@ -97,7 +97,8 @@ class Args:
     capture_video: bool = False
     """record each evaluation's first episode to run_dir/videos/<step>.mp4 (and to wandb with --track)"""
     run_dir: Optional[str] = None
-    """output folder (default: runs/<algo>__<dataset>__s<seed>)"""
+    """output folder (default: runs/<algo>__<dataset>__s<seed>, with each setting that is not the paper's
+    named before the seed as benchmark.sh names it: __dense, __top5, __k5, __k20-noreturn, __frac10, ...)"""
     resume: bool = False
     """continue the run in `run_dir` from its last checkpoint"""
     track: bool = False
@@ -388,9 +389,9 @@ def main(args: Args):
                                seed=args.seed)
     args = resolve_benchmark_defaults(args, data.benchmark)
     algo = Path(__file__).stem
-    variant = ((f"__{args.reward}" if args.reward != "sparse" else "")
-               + (f"__frac{args.data_fraction:g}" if args.data_fraction < 1 else ""))
-    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # sparse and dense never share one
+    variant = ((f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
+               + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else ""))
+    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # no two settings share one
     checkpoint_path = run_dir / "checkpoint.pt"
     if (run_dir / "summary.json").exists() and args.resume:
         print(f"{run_dir} is finished already (summary.json exists)")

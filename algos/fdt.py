@@ -35,7 +35,7 @@ class Args:
     dataset: str = "hopper-medium-replay"
     """registered dataset name (see README) or a path to a local .hdf5 file"""
     top_percent: float = 10.0
-    """D4RL: keep the trajectories whose final return is in this top percentage (robomimic: the successful ones)"""
+    """D4RL only: keep the trajectories whose final return is in this top percentage (robomimic keeps the successful ones)"""
     env: Optional[str] = None
     """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
     reward: Literal["sparse", "dense"] = "sparse"
@@ -100,7 +100,8 @@ class Args:
     capture_video: bool = False
     """record each evaluation's first episode to run_dir/videos/<step>.mp4 (and to wandb with --track)"""
     run_dir: Optional[str] = None
-    """output folder (default: runs/<algo>__<dataset>__s<seed>)"""
+    """output folder (default: runs/<algo>__<dataset>__s<seed>, with each setting that is not the paper's
+    named before the seed as benchmark.sh names it: __dense, __top5, __k5, __k20-noreturn, __frac10, ...)"""
     resume: bool = False
     """continue the run in `run_dir` from its last checkpoint"""
     track: bool = False
@@ -344,21 +345,27 @@ def main(args: Args):
     np.random.seed(args.seed)
     device = torch.device(args.device)
 
+    if args.context_len is not None and args.context_len < 1:
+        raise common.DatasetError(f"--context-len must be at least 1, got {args.context_len}")
+
     # Data: sparse-reward trajectories (common.py) -> tensors on the device
     data = common.load_dataset(args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction,
                                seed=args.seed)
     algo = Path(__file__).stem
-    variant = ((f"__{args.reward}" if args.reward != "sparse" else "")
-               + (f"__frac{args.data_fraction:g}" if args.data_fraction < 1 else ""))
-    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # sparse and dense never share one
+    d4rl = data.benchmark != "robomimic"  # D4RL, or a Minari dataset of the same locomotion tasks
+    default_k = 20 if d4rl else 1
+    K = args.context_len if args.context_len is not None else default_k
+    variant = ((f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
+               + (f"__top{args.top_percent:g}" if args.top_percent != Args.top_percent else "")
+               + (f"__k{K}-noreturn" if not args.condition_on_return else f"__k{K}" if K != default_k else "")
+               + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else ""))
+    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # no two settings share one
     checkpoint_path = run_dir / "checkpoint.pt"
     if (run_dir / "summary.json").exists() and args.resume:
         print(f"{run_dir} is finished already (summary.json exists)")
         return json.loads((run_dir / "summary.json").read_text())
     if checkpoint_path.exists() and not args.resume:
         sys.exit(f"error: {run_dir} holds a run already: pass --resume to continue it, or delete the folder")
-    d4rl = data.benchmark != "robomimic"  # D4RL, or a Minari dataset of the same locomotion tasks
-    K = args.context_len or (20 if d4rl else 1)
     family = data.env_id.split("-")[0]
     if d4rl and not args.target_return and family not in D4RL_TARGET_RETURNS:
         raise common.DatasetError(f"no default target return for {data.env_id}: pass --target-return")
@@ -407,7 +414,7 @@ def main(args: Args):
         print(f"resuming {run_dir} after epoch {start_epoch}")
     run_dir.mkdir(parents=True, exist_ok=True)
     config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
-              "num_transitions": len(data.observations), "context_len": K,
+              "num_transitions": len(data.observations), "benchmark": data.benchmark, "context_len": K,
               "rtg_scale": rtg_scale, "target_return": targets, "last_timestep": int(model.last_timestep),
               "eval_workers": len(envs.workers)}
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))

@@ -85,7 +85,7 @@ def test_sparse_and_dense_runs_never_share_a_folder(d4rl_file, tmp_path, monkeyp
         args.run_dir = None  # the script's own name for the run
         bc.main(args)
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == [
-        "bc__hopper_tiny__dense__s0", "bc__hopper_tiny__frac0.5__s0", "bc__hopper_tiny__s0"]
+        "bc__hopper_tiny__dense__s0", "bc__hopper_tiny__frac50__s0", "bc__hopper_tiny__s0"]
     config = json.loads((tmp_path / "runs" / "bc__hopper_tiny__dense__s0" / "config.json").read_text())
     assert config["reward"] == "dense" and config["data_fraction"] == 1.0
 

@@ -229,7 +229,8 @@ def test_fbc_is_bc_plus_the_filter():
     start = fbc_src.index("def keep_best_trajectories")
     pieces = [
         fbc_src[start : fbc_src.index("\n\n\n", start) + 3],
-        '    top_percent: float = 10.0\n    """D4RL: keep the trajectories whose final return is in this top percentage (robomimic: the successful ones)"""\n',
+        '    top_percent: float = 10.0\n    """D4RL only: keep the trajectories whose final return is in this top percentage (robomimic keeps the successful ones)"""\n',
+        '               + (f"__top{args.top_percent:g}" if args.top_percent != Args.top_percent else "")\n',
         "    data = data.select(keep_best_trajectories(data, args.top_percent))\n"
         '    print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")\n',
     ]

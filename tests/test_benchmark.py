@@ -86,6 +86,16 @@ def opt_value(cmd, flag):
     return cmd[len(cmd) - 1 - cmd[::-1].index(flag) + 1]
 
 
+@pytest.mark.parametrize("profile, runs", [("paper", "runs"), ("quick", "runs-quick"), ("filter-quick", "runs-quick"),
+                                           ("filter", "runs"), ("cost", "runs-cost")])
+def test_each_budget_has_its_own_run_folders(tmp_path, profile, runs):
+    """A finished quick run in runs/ would be skipped by a paper sweep as its own: budgets never share one."""
+    proc = bench("--profile", profile, "--algos", "fbc", "--datasets", "hopper-medium", "--seeds", "0", "--dry-run",
+                 cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert {str(Path(run_key(c)[3]).parent) for c in commands(proc.stdout)} == {runs}
+
+
 def test_quick_dt_learns_and_the_cost_profile_keeps_the_cost_only_budget(tmp_path):
     quick = commands(bench("--quick", "--algos", "dt fdt", "--dry-run", cwd=tmp_path).stdout)
     assert len(quick) == 2 * 2 * 3
@@ -128,6 +138,11 @@ def test_dry_run_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
     (["--jobs", "0"], "JOBS must be a positive integer"),
     (["--profile", "fast"], "unknown profile 'fast'"),
     (["--profile", "filter-quick", "--datasets", "hopper-medium lift-mg"], "sweeps --top-percent, which is for D4RL"),
+    (["--", "--reward", "dense"], "use --profile dense"),
+    (["--", "--device", "cpu", "--top-percent=5"], "use --profile filter"),
+    (["--", "--condition-on-return", "False"], "use --profile conditioning"),
+    (["--", "--data-fraction", "0.5"], "use --profile data-size"),
+    (["--", "--run-dir", "x"], "benchmark.sh names each run's folder"),
 ])
 def test_bad_choices_are_refused_before_anything_runs(tmp_path, args, message):
     proc = bench("--dry-run", *args, cwd=tmp_path)
@@ -273,6 +288,37 @@ def test_each_ablation_profile_lists_its_runs(tmp_path, profile, algos, datasets
     assert all("--steps-per-epoch" in c for c in quick)
     for cmd in {tuple(c[:2] + c[8:]) for c in cmds + quick}:  # each setting's flags as the script parses them
         assert_parses(list(cmd))
+
+
+@pytest.mark.parametrize("profile", ["dense", "filter", "conditioning", "data-size"])
+def test_a_script_run_by_hand_names_its_folder_as_the_profile_does(profile, d4rl_file, robomimic_dense_file, tmp_path,
+                                                                   monkeypatch):
+    """Without --run-dir, a script given a profile's setting picks that profile's folder: a hand run
+    and a sweep share it, and no setting lands in the paper run's folder. Each folder is marked as
+    finished, so `--resume` shows which one the script picked, before it builds anything."""
+    import importlib
+    import json
+
+    import tyro
+
+    datasets = [str(d4rl_file)] + ([] if profile == "filter" else [str(robomimic_dense_file)])  # filter: D4RL only
+    proc = bench("--profile", profile, "--datasets", " ".join(datasets), "--seeds", "1", "--dry-run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    cmds = commands(proc.stdout)
+    assert len({run_key(c)[3] for c in cmds}) == len(cmds) > 1
+    sys.path.insert(0, str(ROOT / "algos"))
+    monkeypatch.chdir(tmp_path)
+    try:
+        for cmd in cmds:
+            folder = tmp_path / run_key(cmd)[3]
+            folder.mkdir(parents=True)
+            (folder / "summary.json").write_text(json.dumps({"folder": folder.name}))
+        for cmd in cmds:
+            module = importlib.import_module(Path(cmd[1]).stem)
+            args = tyro.cli(module.Args, args=[*cmd[2:6], *cmd[8:], *TINY, "--resume"])  # all but --run-dir
+            assert module.main(args) == {"folder": Path(run_key(cmd)[3]).name}, cmd
+    finally:
+        sys.path.remove(str(ROOT / "algos"))
 
 
 def test_an_ablation_sweep_skips_the_paper_sweeps_finished_run(tmp_path):

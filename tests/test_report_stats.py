@@ -229,6 +229,45 @@ def test_ablation_sentences_compare_settings_on_the_seeds_they_share(tmp_path):
     assert "| Hopper - Medium | 20.00 ± 0.00 (n=1) | 70.00 ± 0.00 (n=1) | 35.00 ± 25.00 (n=2) | 60.00 ± 0.00 (n=1) | +10.00 / +10.00 |" in md
 
 
+def test_ablation_rows_keep_each_dataset_apart(tmp_path):
+    """A local file that fits a registered set's row gets a row of its own, as in the paper tables;
+    lift-mg-dense is lift-mg's row (its shaped rewards); and a DT's K counts by its config's
+    benchmark where the name says nothing."""
+    root = tmp_path / "runs"
+    make_run(root, "fbc", "hopper-medium", 0, 60.0)
+    make_setting_run(root, "fbc", "hopper-medium", 0, 90.5, top_percent=5.0)
+    make_run(root, "fbc", "hopper_medium", 0, 10.0, dataset_arg="data/hopper_medium.hdf5")
+    make_setting_run(root, "fbc", "hopper_medium", 0, 10.5, top_percent=5.0)
+    make_run(root, "fbc", "lift-mg", 0, 0.6)
+    make_setting_run(root, "fbc", "lift-mg-dense", 0, 0.8, reward="dense")
+    for k, score in ((20, 50.0), (5, 30.0)):  # no split in the file's name: no row of the paper's tables
+        make_setting_run(root, "dt", "hopper_sac", 0, score, benchmark="d4rl", context_len=k)
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
+    filt = md.split("### How much to filter (top percent)")[1].split("###")[0]
+    assert "| Hopper - Medium | 90.50 ± 0.00 (n=1) | 60.00 ± 0.00 (n=1) |" in filt
+    assert "| `hopper_medium` | 10.50 ± 0.00 (n=1) | 10.00 ± 0.00 (n=1) |" in filt.split("Other datasets:")[1]
+    dense = md.split("### Dense vs sparse rewards")[1].split("###")[0]
+    assert "| Lift | 0.60 ± 0.00 (n=1) | 0.80 ± 0.00 (n=1) |" in dense
+    cond = md.split("### Return conditioning and context length")[1].split("###")[0]
+    assert "| `hopper_sac` | 30.00 ± 0.00 (n=1) | 50.00 ± 0.00 (n=1) |" in cond
+    assert "second run" not in md
+
+
+def test_an_ablation_that_mixes_budgets_says_so(tmp_path):
+    """A quick sweep's 10% run beside a paper-budget 100% run: the difference is not the data alone."""
+    root = tmp_path / "runs"
+    make_run(root, "fbc", "hopper-medium", 0, 60.0)  # 2 x 1000 steps
+    quick = make_setting_run(root, "fbc", "hopper-medium", 0, 40.0, data_fraction=0.1)
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "a"), bootstrap_reps=100, curves=False))
+    assert "Mixed budgets" not in md  # no batch size in these configs: nothing to compare
+    for run, steps in ((root / "fbc__hopper-medium__s0", 1000), (quick, 500)):
+        config = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**config, "steps_per_epoch": steps, "batch_size": 100}))
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "b"), bootstrap_reps=100, curves=False))
+    section = md.split("### How much data (fraction of the trajectories)")[1]
+    assert "**Mixed budgets**: FBC 1,000 steps × batch 100 and 2,000 steps × batch 100." in section
+
+
 def test_no_ablation_section_without_ablation_runs(text):
     md, _, _ = text
     assert "## Ablations" not in md
