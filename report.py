@@ -876,12 +876,20 @@ def row_dataset(name: str) -> str:
 
 
 def ablation_rows(runs) -> dict:
-    """Dataset name -> (row label, benchmark) for the ablation tables: the paper tables' rule, one
-    dataset per row (a registered name first), the rest each in a row of its own under "other"."""
+    """Dataset name -> (row label, benchmark, group) for the ablation tables: the paper tables' rule,
+    one dataset per row (a registered name first), the rest each in a row of its own under "other".
+    The group is the paper's for the row (D4RL: the split) and orders the rows as its tables do."""
     rows_of, _, _ = assign_rows([replace(r, dataset=row_dataset(r.dataset)) for r in runs])
     taken = {name: place for place, name in rows_of.items()}
-    return {r.dataset: ((row_label(*taken[d]), taken[d][0]) if (d := row_dataset(r.dataset)) in taken else (f"`{d}`", "other"))
-            for r in runs}
+
+    def row(name):
+        if name not in taken:
+            return f"`{name}`", "other", (0, 0, name)
+        bench, key = taken[name]
+        order = ((list(D4RL_GROUPS).index(key[1]), list(D4RL_FAMILIES).index(key[0]), key[1]) if bench == "d4rl"
+                 else (0, list(ROBOMIMIC_TASKS).index(key), key))
+        return row_label(bench, key), bench, order
+    return {r.dataset: row(row_dataset(r.dataset)) for r in runs}
 
 
 def ablation_cells(runs, options, rows) -> tuple[dict, dict]:
@@ -889,7 +897,7 @@ def ablation_cells(runs, options, rows) -> tuple[dict, dict]:
     row label -> its benchmark ("d4rl", "robomimic", or "other"); `rows` is `ablation_rows`'s."""
     cells, bench_of = {}, {}
     for r in runs:
-        row, bench = rows[r.dataset]
+        row, bench, _ = rows[r.dataset]
         bench_of[row] = bench
         values = {**PAPER_SETTING, **dict(r.setting)}
         if "context_len" in options:  # the run's K, or (an older config) its benchmark's default
@@ -914,33 +922,40 @@ def paired_diff(cells, x, y) -> Optional[float]:
     return means[0] - means[1] if means else None
 
 
-def ablation_table(cells, rows, columns, options, extra=None) -> list[str]:
-    """One benchmark's rows (the paper's table layout: a row per dataset, then their average) and a
-    column per (method, setting); `extra`: (header, row -> cell) for one more column."""
+def ablation_table(cells, groups, columns, options, extra=None) -> list[str]:
+    """One benchmark's table in the paper's layout: each group's rows (a dataset each) and their
+    average, then the total average when there are several groups; a column per (method, setting).
+    `groups`: [(average row's label, rows)]; `extra`: (header, row -> cell) for one more column."""
     fmt_scores = lambda v: f"{np.mean(list(v.values())):.2f} ± {np.std(list(v.values())):.2f} (n={len(v)})" if v else "—"  # noqa: E731
-    md = ["| Dataset | " + " | ".join(setting_label(a, options, dict(zip(options, v))) for a, v in columns)
-          + (f" | {extra[0]}" if extra else "") + " |", "|---|" + "---|" * (len(columns) + bool(extra))]
-    for row in rows:
-        md.append(f"| {row} | " + " | ".join(fmt_scores(cells.get((row, a, v), {})) for a, v in columns)
-                  + (f" | {extra[1](row)}" if extra else "") + " |")
-    if len(rows) > 1:
-        average = []
+
+    def average(label, rows):
+        cols = []
         for a, v in columns:
             means = [np.mean(list(cells[(row, a, v)].values())) for row in rows if cells.get((row, a, v))]
-            average.append("—" if not means else f"{np.mean(means):.2f}" + (f" ({len(means)}/{len(rows)} sets)" if len(means) < len(rows) else ""))
-        md.append("| Average | " + " | ".join(average) + (" |" if not extra else " | |"))
+            cols.append("—" if not means else f"{np.mean(means):.2f}" + (f" ({len(means)}/{len(rows)} sets)" if len(means) < len(rows) else ""))
+        return f"| **{label}** | " + " | ".join(cols) + (" |" if not extra else " | |")
+
+    md = ["| Dataset | " + " | ".join(setting_label(a, options, dict(zip(options, v))) for a, v in columns)
+          + (f" | {extra[0]}" if extra else "") + " |", "|---|" + "---|" * (len(columns) + bool(extra))]
+    for label, rows in groups:
+        for row in rows:
+            md.append(f"| {row} | " + " | ".join(fmt_scores(cells.get((row, a, v), {})) for a, v in columns)
+                      + (f" | {extra[1](row)}" if extra else "") + " |")
+        md.append(average(label, rows))
+    if len(groups) > 1:
+        md.append(average("Total Average", [row for _, rows in groups for row in rows]))
     return md
 
 
-def dense_aggregates(paper_runs, dense_runs, algos, reps: int, seed: int) -> list[str]:
+def dense_aggregates(paper_runs, dense_runs, algos, rows_of, reps: int, seed: int) -> list[str]:
     """Per benchmark and reward mode, on the datasets that have dense runs: each method's IQM of the
     final score and P(DT > FBC), with the aggregate section's 95% stratified-bootstrap CIs where every
     dataset has 2 seeds or more."""
     md = []
     methods = [a for a in algos if a in {r.algo for r in dense_runs}]
-    dense_rows = {row_label(*p) for r in dense_runs if (p := classify(r.dataset, r.config.get("env")))}
-    in_rows = lambda runs, bench: [r for r in runs if (p := classify(r.dataset, r.config.get("env")))  # noqa: E731
-                                   and p[0] == bench and row_label(*p) in dense_rows]
+    dense_rows = {rows_of[r.dataset][0] for r in dense_runs}
+    in_rows = lambda runs, bench: [r for r in runs if rows_of[r.dataset][1] == bench  # noqa: E731
+                                   and rows_of[r.dataset][0] in dense_rows]
     for bench, (title, unit, scale) in BENCHMARKS.items():
         lines = []
         for mode, mode_runs in (("sparse", in_rows(paper_runs, bench)), ("dense", in_rows(dense_runs, bench))):
@@ -967,7 +982,7 @@ def dense_aggregates(paper_runs, dense_runs, algos, reps: int, seed: int) -> lis
             seeds = min(len(sc.runs) for sc in per_algo.values())
             lines.append(f"| {mode} | {len(datasets)} × {seeds} | " + " | ".join(cells) + f" | {poi} |")
         if lines:
-            md += [f"Aggregates on {title} (final {unit}; 95% CIs where every dataset has 2 seeds or more, "
+            md += [f"Aggregates on {title.removeprefix('sparsified ')} (final {unit}; 95% CIs where every dataset has 2 seeds or more, "
                    f"{reps} bootstrap repetitions, seed {seed}; the sparse runs of the datasets that have dense ones):", "",
                    "| Rewards | Datasets × seeds | " + " | ".join(f"IQM {a.upper()}" for a in methods) + " | P(DT > FBC) |",
                    "|---|---|" + "---|" * (len(methods) + 1)] + lines + [""]
@@ -1029,7 +1044,8 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
         ablated = {r.algo for r in mine}
         cells, bench_of = ablation_cells(mine + [r for r in paper_runs if r.algo in ablated], options, rows_of)
         swept, _ = ablation_cells(mine, options, rows_of)
-        rows = sorted({row for row, _, _ in swept})  # the datasets the ablation ran on
+        row_order = {label: key for label, _, key in rows_of.values()}
+        rows = sorted({row for row, _, _ in swept}, key=row_order.get)  # the datasets the ablation ran on, the paper's order
         cells = {k: v for k, v in cells.items() if k[0] in rows}
         order = lambda v: tuple(x != PAPER_SETTING["reward"] for x in v) if options == ("reward",) else v  # noqa: E731
         columns = sorted({(a, v) for _, a, v in cells}, key=lambda c: (algos.index(c[0]) if c[0] in algos else 99, order(c[1])))
@@ -1041,14 +1057,20 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
             extra = ("DT − FBC (sparse / dense)", dt_minus_fbc)
         md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n). Differences and the best "
                "setting below compare cells on the seeds they share.", ""]
-        md += mixed_budgets([r for r in mine + paper_runs if r.algo in ablated and rows_of[r.dataset][0] in rows])
+        md += mixed_budgets([(rows_of[r.dataset][0], r) for r in mine + paper_runs
+                             if r.algo in ablated and rows_of[r.dataset][0] in rows])
         for bench in ("d4rl", "robomimic", "other"):
             bench_rows = [row for row in rows if bench_of[row] == bench]
             if bench_rows:
-                md += ([f"{BENCHMARKS[bench][0] if bench in BENCHMARKS else 'Other datasets'}:", ""]
-                       + ablation_table(cells, bench_rows, columns, options, extra) + [""])
+                groups = ([(f"{D4RL_GROUPS[split]} Average", [row for row in bench_rows if row_order[row][2] == split])
+                           for split in D4RL_GROUPS if any(row_order[row][2] == split for row in bench_rows)]
+                          if bench == "d4rl" else [("Average", bench_rows)])
+                heading = "D4RL, sparsified and dense" if bench == "d4rl" and options == ("reward",) else (
+                    BENCHMARKS[bench][0] if bench in BENCHMARKS else "Other datasets")
+                md += ([f"{heading}:", ""]
+                       + ablation_table(cells, groups, columns, options, extra) + [""])
         if options == ("reward",):
-            md += dense_aggregates(paper_runs, [r for r in mine if r.setting], algos, reps, seed)
+            md += dense_aggregates(paper_runs, [r for r in mine if r.setting], algos, rows_of, reps, seed)
         md += [ablation_sentence(options, rows, columns, cells), ""]
         if plots and options != ("reward",):
             name = {"top_percent": "filter", "data_fraction": "data_size"}.get(options[0], "conditioning")
@@ -1058,16 +1080,18 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
 
 
 def mixed_budgets(runs) -> list[str]:
-    """A warning when a method's runs in an ablation had more than one budget (a quick sweep's runs
-    beside a paper sweep's in one folder), so its settings differ in more than the setting."""
+    """A warning when a method's runs on one dataset of an ablation had more than one budget (a quick
+    sweep's runs beside a paper sweep's in one folder), so its settings differ in more than the
+    setting. `runs`: (row label, run) pairs."""
     budgets = {}
-    for r in runs:
+    for row, r in runs:
         if r.finished and (b := run_budget(r)) is not None:
-            budgets.setdefault(r.algo, set()).add(b[:2])  # K is a setting of its own (the conditioning sweep)
-    mixed = {a: sorted(b) for a, b in sorted(budgets.items()) if len(b) > 1}
+            budgets.setdefault((r.algo, row), set()).add(b[:2])  # K is a setting of its own (the conditioning sweep)
+    mixed = {key: sorted(b) for key, b in sorted(budgets.items()) if len(b) > 1}
     if not mixed:
         return []
-    parts = [f"{a.upper()} " + " and ".join(f"{steps:,} steps × batch {batch}" for steps, batch in b) for a, b in mixed.items()]
+    parts = [f"{a.upper()} on {row}: " + " and ".join(f"{steps:,} steps × batch {batch}" for steps, batch in b)
+             for (a, row), b in mixed.items()]
     return [f"**Mixed budgets**: {'; '.join(parts)}. These settings differ in their budget too; give each budget "
             "its own runs folder (benchmark.sh's defaults do).", ""]
 

@@ -195,21 +195,25 @@ def test_ablation_sections_have_the_paper_layout_plots_and_the_dense_aggregates(
         make_setting_run(root, "fbc", "hopper-medium", seed, 40.0 + seed, top_percent=1.0)  # one dataset swept
         make_setting_run(root, "fdt", "hopper-medium", seed, 45.0, top_percent=1.0)
         make_setting_run(root, "fdt", "hopper-medium", seed, 55.0 - seed, top_percent=50.0)
+    make_setting_run(root, "fbc", "hopper-medium-replay", 0, 30.0, top_percent=1.0)  # a second split: Table 1's groups
     out = tmp_path / "out"
     md = report.main(report.Args(runs=str(root), out=str(out), bootstrap_reps=200, expected_seeds=2))
     dense = md.split("### Dense vs sparse rewards")[1].split("###")[0]
     assert ("| Dataset | DT sparse | DT dense | FBC sparse | FBC dense | DT − FBC (sparse / dense) |") in dense
     assert "| Hopper - Medium | 50.50 ± 0.50 (n=2) | 80.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 70.50 ± 0.50 (n=2) | -10.00 / +10.00 |" in dense
-    assert "| Average | 55.50 | 85.50 | 65.50 | 75.50 | |" in dense
+    assert "| **Medium Average** | 55.50 | 85.50 | 65.50 | 75.50 | |" in dense  # the paper's group row
     assert "| sparse | 2 × 2 | 0.55 [0.55, 0.56] | 0.66 [0.65, 0.66] | 0.00 [0.00, 0.00] (2 datasets) |" in dense
     assert "| dense | 2 × 2 | 0.85 [0.85, 0.86] | 0.76 [0.75, 0.76] | 1.00 [1.00, 1.00] (2 datasets) |" in dense
     assert "positive on 2 of 2 datasets with dense rewards, and on 0 of 2 with sparse ones" in dense
     filt = md.split("### How much to filter (top percent)")[1].split("###")[0]
     assert "Walker" not in filt  # only the datasets the sweep ran on
+    labels = [line.split(" | ")[0].strip("| ") for line in filt.splitlines() if line.startswith("| ") and "---" not in line]
+    assert labels == ["Dataset", "Hopper - Medium", "**Medium Average**", "Hopper - Medium Replay",
+                      "**Medium-Replay Average**", "**Total Average**"]  # the paper's order, not the alphabet's
     assert "| Hopper - Medium | 40.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 45.00 ± 0.00 (n=2) | 54.50 ± 0.50 (n=2) |" in filt
     assert "![filter__hopper_medium](ablations/filter__hopper_medium.png)" in filt
     cond = md.split("### Return conditioning and context length")[1].split("###")[0]
-    assert "| Average | 35.00 | 55.50 |" in cond  # K = 5 against the paper's K = 20, both datasets
+    assert "| **Medium Average** | 35.00 | 55.50 |" in cond  # K = 5 against the paper's K = 20, both datasets
     names = {p.name for p in (out / "ablations").glob("*.png")}
     assert names == {"filter__hopper_medium.png", "conditioning__hopper_medium.png", "conditioning__walker_medium.png"}
 
@@ -258,14 +262,19 @@ def test_an_ablation_that_mixes_budgets_says_so(tmp_path):
     root = tmp_path / "runs"
     make_run(root, "fbc", "hopper-medium", 0, 60.0)  # 2 x 1000 steps
     quick = make_setting_run(root, "fbc", "hopper-medium", 0, 40.0, data_fraction=0.1)
+    make_run(root, "fbc", "lift-mg", 0, 0.6)  # another dataset, another budget: no mix
+    quick_lift = make_setting_run(root, "fbc", "lift-mg", 0, 0.4, data_fraction=0.1)
+    for run in (root / "fbc__lift-mg__s0", quick_lift):
+        config = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**config, "steps_per_epoch": 4000, "batch_size": 100}))
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "a"), bootstrap_reps=100, curves=False))
-    assert "Mixed budgets" not in md  # no batch size in these configs: nothing to compare
+    assert "Mixed budgets" not in md  # Hopper's configs have no batch size: nothing to compare there
     for run, steps in ((root / "fbc__hopper-medium__s0", 1000), (quick, 500)):
         config = json.loads((run / "config.json").read_text())
         (run / "config.json").write_text(json.dumps({**config, "steps_per_epoch": steps, "batch_size": 100}))
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "b"), bootstrap_reps=100, curves=False))
     section = md.split("### How much data (fraction of the trajectories)")[1]
-    assert "**Mixed budgets**: FBC 1,000 steps × batch 100 and 2,000 steps × batch 100." in section
+    assert "**Mixed budgets**: FBC on Hopper - Medium: 1,000 steps × batch 100 and 2,000 steps × batch 100." in section
 
 
 def test_no_ablation_section_without_ablation_runs(text):
