@@ -42,9 +42,13 @@
 #                                to its own cores; slurm: the task's --cpus-per-task)
 #             --dry-run          print the commands that would run, run nothing
 #             --no-report        do not run report.py at the end
-#   Everything after `--` is passed to every script, after the profile's flags (so it overrides them).
+#   Everything after `--` is passed to every script, after the profile's flags (so it overrides its
+#   budget), except what a run folder's name says (--reward, --top-percent, --context-len,
+#   --condition-on-return, --data-fraction: the profiles set them; --dataset, --seed, --run-dir),
+#   which is refused.
 #
-# A run goes to $RUNS/<algo>__<dataset>__s<seed> (dataset: registered name, or a file's stem), its
+# A run goes to $RUNS/<algo>__<dataset>__s<seed> (dataset: registered name, or a file's stem; an
+# ablation's setting before the seed: __dense, __top5, __k5, __k20-noreturn, __frac10), its
 # stdout/stderr to log.txt there (appended, one header per session). A run whose summary.json exists
 # is skipped; one with a checkpoint.pt but no summary.json (interrupted) is continued with --resume.
 # A failed run does not stop the others; failures are listed at the end with their logs, and the
@@ -149,14 +153,16 @@ while [ $# -gt 0 ]; do
     esac
 done
 
-for arg in "${EXTRA[@]}"; do  # the settings a run folder's name encodes come from the profile, never from after --
-    case "${arg%%=*}" in
+for arg in ${EXTRA[@]+"${EXTRA[@]}"}; do  # what a run folder's name says comes from the profile, never from after --
+    flag="${arg%%=*}" && flag="${flag//_/-}"  # tyro takes --top_percent and --top-percent=5 too
+    case "$flag" in
         --reward)      die "--reward after -- would put dense runs in the sparse runs' folders: use --profile dense" ;;
         --top-percent) die "--top-percent after -- would put its runs in the paper runs' folders: use --profile filter" ;;
         --context-len|--condition-on-return)
-                       die "${arg%%=*} after -- would put its runs in the paper runs' folders: use --profile conditioning" ;;
+                       die "$flag after -- would put its runs in the paper runs' folders: use --profile conditioning" ;;
         --data-fraction) die "--data-fraction after -- would put its runs in the paper runs' folders: use --profile data-size" ;;
-        --run-dir)     die "--run-dir after --: benchmark.sh names each run's folder (under --runs)" ;;
+        --run-dir|--dataset|--seed)
+                       die "$flag after --: benchmark.sh names each run's folder from --datasets, --seeds and --runs" ;;
     esac
 done
 
@@ -234,6 +240,8 @@ for d in "${DATASET_LIST[@]}"; do
     fi
     [ "$SWEEP" = filter ] && is_robosuite "$name" && \
         die "the filter profile sweeps --top-percent, which is for D4RL data (on $name FBC and FDT keep the successful trajectories): leave $d out"
+    [ "$SWEEP" = dense ] && [[ "$name" == lift-mg || "$name" == can-mg ]] && \
+        die "the dense profile needs robomimic's shaped rewards, which $name does not have: name $name-dense instead"
 done
 
 export PYTHONUNBUFFERED="${PYTHONUNBUFFERED:-1}"  # logs are live, and complete when a run is killed
@@ -275,7 +283,7 @@ for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has
                 cmd=("$PYTHON" "$HERE/algos/$algo.py" --dataset "$d" --seed "$seed" --run-dir "$run_dir")
                 [ "$QUICK" = 1 ] && read -r -a flags <<< "$(quick_flags "$algo" "$name")" && cmd+=("${flags[@]}")
                 [ "$setting" = - ] || { read -r -a flags <<< "$setting_flags"; cmd+=("${flags[@]}"); }
-                cmd+=("${EXTRA[@]}")
+                cmd+=(${EXTRA[@]+"${EXTRA[@]}"})
                 RUN_DIRS+=("$run_dir")
                 cmd="$(printf '%q ' "${cmd[@]}")"
                 RUN_CMDS+=("${cmd% }")

@@ -129,9 +129,14 @@ def run_setting(config: dict, dataset: str) -> tuple:
     k = config.get("context_len")
     place = classify(dataset, config.get("env"))
     benchmark = config.get("benchmark", place[0] if place else None)
-    if k is not None and benchmark is not None and k != (1 if benchmark == "robomimic" else 20):
+    if k is not None and benchmark is not None and k != paper_context_len(benchmark):
         setting.append(("context_len", k))
     return tuple(sorted(setting))
+
+
+def paper_context_len(benchmark: str) -> int:
+    """DT's K in the paper (and the scripts' default): 1 on robomimic, 20 on the locomotion tasks."""
+    return 1 if benchmark == "robomimic" else 20
 
 
 def read_json(path: Path) -> Optional[dict]:
@@ -869,17 +874,18 @@ def setting_label(algo: str, options: tuple, values: dict) -> str:
     return " ".join([algo.upper()] + [labels[option](values[option]) for option in options])
 
 
-def row_dataset(name: str) -> str:
-    """The dataset an ablation row is about: lift-mg-dense is lift-mg with robomimic's shaped rewards."""
-    base = name.removesuffix("-dense")
-    return base if base in REGISTERED else name
+def row_dataset(run: Run) -> str:
+    """The dataset an ablation row is about: a dense run on lift-mg-dense is lift-mg's, with robomimic's
+    shaped rewards (a sparse run there is a dataset of its own)."""
+    base = run.dataset.removesuffix("-dense")
+    return base if dict(run.setting).get("reward") == "dense" and base in REGISTERED else run.dataset
 
 
 def ablation_rows(runs) -> dict:
-    """Dataset name -> (row label, benchmark, group) for the ablation tables: the paper tables' rule,
+    """`row_dataset` -> (row label, benchmark, group) for the ablation tables: the paper tables' rule,
     one dataset per row (a registered name first), the rest each in a row of its own under "other".
     The group is the paper's for the row (D4RL: the split) and orders the rows as its tables do."""
-    rows_of, _, _ = assign_rows([replace(r, dataset=row_dataset(r.dataset)) for r in runs])
+    rows_of, _, _ = assign_rows([replace(r, dataset=row_dataset(r)) for r in runs])
     taken = {name: place for place, name in rows_of.items()}
 
     def row(name):
@@ -889,7 +895,7 @@ def ablation_rows(runs) -> dict:
         order = ((list(D4RL_GROUPS).index(key[1]), list(D4RL_FAMILIES).index(key[0]), key[1]) if bench == "d4rl"
                  else (0, list(ROBOMIMIC_TASKS).index(key), key))
         return row_label(bench, key), bench, order
-    return {r.dataset: row(row_dataset(r.dataset)) for r in runs}
+    return {row_dataset(r): row(row_dataset(r)) for r in runs}
 
 
 def ablation_cells(runs, options, rows) -> tuple[dict, dict]:
@@ -897,12 +903,11 @@ def ablation_cells(runs, options, rows) -> tuple[dict, dict]:
     row label -> its benchmark ("d4rl", "robomimic", or "other"); `rows` is `ablation_rows`'s."""
     cells, bench_of = {}, {}
     for r in runs:
-        row, bench, _ = rows[r.dataset]
+        row, bench, _ = rows[row_dataset(r)]
         bench_of[row] = bench
         values = {**PAPER_SETTING, **dict(r.setting)}
         if "context_len" in options:  # the run's K, or (an older config) its benchmark's default
-            values.setdefault("context_len", r.config.get("context_len")
-                              or (1 if r.config.get("benchmark", bench) == "robomimic" else 20))
+            values.setdefault("context_len", r.config.get("context_len") or paper_context_len(r.config.get("benchmark", bench)))
         scores = cells.setdefault((row, r.algo, tuple(values[o] for o in options)), {})
         if r.finished:
             scores[r.seed] = float(r.summary["final_score"])
@@ -922,28 +927,29 @@ def paired_diff(cells, x, y) -> Optional[float]:
     return means[0] - means[1] if means else None
 
 
-def ablation_table(cells, groups, columns, options, extra=None) -> list[str]:
+def ablation_table(cells, groups, columns, options, extra=None, table_total=None) -> list[str]:
     """One benchmark's table in the paper's layout: each group's rows (a dataset each) and their
-    average, then the total average when there are several groups; a column per (method, setting).
-    `groups`: [(average row's label, rows)]; `extra`: (header, row -> cell) for one more column."""
+    average, then the total average if `table_total` (the datasets of the paper's whole table, D4RL's
+    9) is given; a column per (method, setting). `groups`: [(average row's label, rows, the datasets
+    the paper's group has)]; `extra`: (header, row -> cell) for one more column."""
     fmt_scores = lambda v: f"{np.mean(list(v.values())):.2f} ± {np.std(list(v.values())):.2f} (n={len(v)})" if v else "—"  # noqa: E731
 
-    def average(label, rows):
+    def average(label, rows, total):  # as Table 1's: "(k/N sets)" when it lacks some of the group's N
         cols = []
         for a, v in columns:
             means = [np.mean(list(cells[(row, a, v)].values())) for row in rows if cells.get((row, a, v))]
-            cols.append("—" if not means else f"{np.mean(means):.2f}" + (f" ({len(means)}/{len(rows)} sets)" if len(means) < len(rows) else ""))
+            cols.append("—" if not means else f"{np.mean(means):.2f}" + (f" ({len(means)}/{total} sets)" if len(means) < total else ""))
         return f"| **{label}** | " + " | ".join(cols) + (" |" if not extra else " | |")
 
     md = ["| Dataset | " + " | ".join(setting_label(a, options, dict(zip(options, v))) for a, v in columns)
           + (f" | {extra[0]}" if extra else "") + " |", "|---|" + "---|" * (len(columns) + bool(extra))]
-    for label, rows in groups:
+    for label, rows, total in groups:
         for row in rows:
             md.append(f"| {row} | " + " | ".join(fmt_scores(cells.get((row, a, v), {})) for a, v in columns)
                       + (f" | {extra[1](row)}" if extra else "") + " |")
-        md.append(average(label, rows))
-    if len(groups) > 1:
-        md.append(average("Total Average", [row for _, rows in groups for row in rows]))
+        md.append(average(label, rows, total))
+    if table_total:
+        md.append(average("Total Average", [row for _, rows, _ in groups for row in rows], table_total))
     return md
 
 
@@ -953,9 +959,9 @@ def dense_aggregates(paper_runs, dense_runs, algos, rows_of, reps: int, seed: in
     dataset has 2 seeds or more."""
     md = []
     methods = [a for a in algos if a in {r.algo for r in dense_runs}]
-    dense_rows = {rows_of[r.dataset][0] for r in dense_runs}
-    in_rows = lambda runs, bench: [r for r in runs if rows_of[r.dataset][1] == bench  # noqa: E731
-                                   and rows_of[r.dataset][0] in dense_rows]
+    dense_rows = {rows_of[row_dataset(r)][0] for r in dense_runs}
+    in_rows = lambda runs, bench: [r for r in runs if rows_of[row_dataset(r)][1] == bench  # noqa: E731
+                                   and rows_of[row_dataset(r)][0] in dense_rows]
     for bench, (title, unit, scale) in BENCHMARKS.items():
         lines = []
         for mode, mode_runs in (("sparse", in_rows(paper_runs, bench)), ("dense", in_rows(dense_runs, bench))):
@@ -1042,7 +1048,8 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
         if not mine:
             continue
         ablated = {r.algo for r in mine}
-        cells, bench_of = ablation_cells(mine + [r for r in paper_runs if r.algo in ablated], options, rows_of)
+        pool = mine + [r for r in paper_runs if r.algo in ablated]
+        cells, bench_of = ablation_cells(pool, options, rows_of)
         swept, _ = ablation_cells(mine, options, rows_of)
         row_order = {label: key for label, _, key in rows_of.values()}
         rows = sorted({row for row, _, _ in swept}, key=row_order.get)  # the datasets the ablation ran on, the paper's order
@@ -1057,18 +1064,21 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
             extra = ("DT − FBC (sparse / dense)", dt_minus_fbc)
         md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n). Differences and the best "
                "setting below compare cells on the seeds they share.", ""]
-        md += mixed_budgets([(rows_of[r.dataset][0], r) for r in mine + paper_runs
-                             if r.algo in ablated and rows_of[r.dataset][0] in rows])
+        md += mixed_budgets([(label, r) for r in pool if (label := rows_of[row_dataset(r)][0]) in rows])
         for bench in ("d4rl", "robomimic", "other"):
             bench_rows = [row for row in rows if bench_of[row] == bench]
             if bench_rows:
-                groups = ([(f"{D4RL_GROUPS[split]} Average", [row for row in bench_rows if row_order[row][2] == split])
-                           for split in D4RL_GROUPS if any(row_order[row][2] == split for row in bench_rows)]
-                          if bench == "d4rl" else [("Average", bench_rows)])
+                if bench == "d4rl":  # Table 1: each split's rows and average (of its 3), then the total (of 9)
+                    groups = [(f"{D4RL_GROUPS[split]} Average", [row for row in bench_rows if row_order[row][2] == split],
+                               len(D4RL_FAMILIES)) for split in D4RL_GROUPS]
+                    groups = [g for g in groups if g[1]]
+                else:
+                    groups = [("Average", bench_rows, len(ROBOMIMIC_TASKS) if bench == "robomimic" else len(bench_rows))]
                 heading = "D4RL, sparsified and dense" if bench == "d4rl" and options == ("reward",) else (
                     BENCHMARKS[bench][0] if bench in BENCHMARKS else "Other datasets")
                 md += ([f"{heading}:", ""]
-                       + ablation_table(cells, groups, columns, options, extra) + [""])
+                       + ablation_table(cells, groups, columns, options, extra,
+                                        len(D4RL_FAMILIES) * len(D4RL_GROUPS) if bench == "d4rl" else None) + [""])
         if options == ("reward",):
             md += dense_aggregates(paper_runs, [r for r in mine if r.setting], algos, rows_of, reps, seed)
         md += [ablation_sentence(options, rows, columns, cells), ""]

@@ -140,6 +140,15 @@ def test_a_data_fraction_keeps_whole_trajectories_the_same_for_every_algorithm(d
         common.load_dataset(str(d4rl_file), data_fraction=1.5)
 
 
+def test_a_bad_data_fraction_is_refused_before_a_download(monkeypatch):
+    def no_download(name):
+        raise AssertionError(f"fetched {name}")
+
+    monkeypatch.setattr(common, "fetch", no_download)
+    with pytest.raises(common.DatasetError, match=r"--data-fraction must be in \(0, 1\], got 0"):
+        common.load_dataset("hopper-medium", data_fraction=0.0)
+
+
 def test_dense_robomimic_dt_targets_the_best_demo_return(robomimic_dense_file, tmp_path):
     """Shaped robomimic returns have no published target: DT aims at the data's best trajectory
     return, which also scales the returns-to-go into [0, 1]."""

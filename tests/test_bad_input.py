@@ -29,12 +29,13 @@ def bad_files(tmp_path_factory, d4rl_file, robomimic_file):
         "top_percent": (d4rl_file, ["--top-percent", "150"], "--top-percent must be in (0, 100]"),
         "top_percent_robomimic": (robomimic_file, ["--top-percent", "50"], "the successful trajectories are kept"),
         "dense_on_sparse": (robomimic_file, ["--reward", "dense"], "a sparse file; --reward dense needs"),
+        "context_len": (d4rl_file, ["--context-len", "0"], "--context-len must be at least 1"),
     }
 
 
 # robosuite's check is common.py's, the same for every script: two scripts carry it (a robosuite env takes seconds)
 CASES = [(s, c) for s in SCRIPTS for c in ("nan", "env")] + [("bc", "layout14"), ("dt", "layout14")] + \
-        [("dt", "dense_on_sparse")] + \
+        [("dt", "dense_on_sparse"), ("dt", "context_len"), ("fdt", "context_len")] + \
         [(s, c) for s in ("fbc", "fdt") for c in ("no_success", "top_percent", "top_percent_robomimic")]
 
 

@@ -143,6 +143,9 @@ def test_dry_run_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
     (["--", "--condition-on-return", "False"], "use --profile conditioning"),
     (["--", "--data-fraction", "0.5"], "use --profile data-size"),
     (["--", "--run-dir", "x"], "benchmark.sh names each run's folder"),
+    (["--", "--top_percent", "5"], "use --profile filter"),  # tyro's other spelling
+    (["--", "--seed=3"], "benchmark.sh names each run's folder"),
+    (["--profile", "dense", "--datasets", "hopper-medium can-mg"], "name can-mg-dense instead"),
 ])
 def test_bad_choices_are_refused_before_anything_runs(tmp_path, args, message):
     proc = bench("--dry-run", *args, cwd=tmp_path)

@@ -201,7 +201,8 @@ def test_ablation_sections_have_the_paper_layout_plots_and_the_dense_aggregates(
     dense = md.split("### Dense vs sparse rewards")[1].split("###")[0]
     assert ("| Dataset | DT sparse | DT dense | FBC sparse | FBC dense | DT − FBC (sparse / dense) |") in dense
     assert "| Hopper - Medium | 50.50 ± 0.50 (n=2) | 80.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 70.50 ± 0.50 (n=2) | -10.00 / +10.00 |" in dense
-    assert "| **Medium Average** | 55.50 | 85.50 | 65.50 | 75.50 | |" in dense  # the paper's group row
+    assert "| **Medium Average** | 55.50 (2/3 sets) | 85.50 (2/3 sets) | 65.50 (2/3 sets) | 75.50 (2/3 sets) | |" in dense
+    assert "| **Total Average** | 55.50 (2/9 sets) |" in dense  # Table 1's group and total rows
     assert "| sparse | 2 × 2 | 0.55 [0.55, 0.56] | 0.66 [0.65, 0.66] | 0.00 [0.00, 0.00] (2 datasets) |" in dense
     assert "| dense | 2 × 2 | 0.85 [0.85, 0.86] | 0.76 [0.75, 0.76] | 1.00 [1.00, 1.00] (2 datasets) |" in dense
     assert "positive on 2 of 2 datasets with dense rewards, and on 0 of 2 with sparse ones" in dense
@@ -213,7 +214,7 @@ def test_ablation_sections_have_the_paper_layout_plots_and_the_dense_aggregates(
     assert "| Hopper - Medium | 40.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 45.00 ± 0.00 (n=2) | 54.50 ± 0.50 (n=2) |" in filt
     assert "![filter__hopper_medium](ablations/filter__hopper_medium.png)" in filt
     cond = md.split("### Return conditioning and context length")[1].split("###")[0]
-    assert "| **Medium Average** | 35.00 | 55.50 |" in cond  # K = 5 against the paper's K = 20, both datasets
+    assert "| **Medium Average** | 35.00 (2/3 sets) | 55.50 (2/3 sets) |" in cond  # K = 5 against the paper's K = 20
     names = {p.name for p in (out / "ablations").glob("*.png")}
     assert names == {"filter__hopper_medium.png", "conditioning__hopper_medium.png", "conditioning__walker_medium.png"}
 
@@ -244,6 +245,7 @@ def test_ablation_rows_keep_each_dataset_apart(tmp_path):
     make_setting_run(root, "fbc", "hopper_medium", 0, 10.5, top_percent=5.0)
     make_run(root, "fbc", "lift-mg", 0, 0.6)
     make_setting_run(root, "fbc", "lift-mg-dense", 0, 0.8, reward="dense")
+    make_run(root, "fbc", "lift-mg-dense", 0, 0.3, folder="z_last")  # sparse on the dense file: not lift-mg's row
     for k, score in ((20, 50.0), (5, 30.0)):  # no split in the file's name: no row of the paper's tables
         make_setting_run(root, "dt", "hopper_sac", 0, score, benchmark="d4rl", context_len=k)
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
@@ -252,6 +254,7 @@ def test_ablation_rows_keep_each_dataset_apart(tmp_path):
     assert "| `hopper_medium` | 10.50 ± 0.00 (n=1) | 10.00 ± 0.00 (n=1) |" in filt.split("Other datasets:")[1]
     dense = md.split("### Dense vs sparse rewards")[1].split("###")[0]
     assert "| Lift | 0.60 ± 0.00 (n=1) | 0.80 ± 0.00 (n=1) |" in dense
+    assert "0.30" not in dense  # lift-mg-dense's sparse run is neither lift-mg's nor a row: nothing swept there
     cond = md.split("### Return conditioning and context length")[1].split("###")[0]
     assert "| `hopper_sac` | 30.00 ± 0.00 (n=1) | 50.00 ± 0.00 (n=1) |" in cond
     assert "second run" not in md
