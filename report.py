@@ -1081,7 +1081,7 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
                                         len(D4RL_FAMILIES) * len(D4RL_GROUPS) if bench == "d4rl" else None) + [""])
         if options == ("reward",):
             md += dense_aggregates(paper_runs, [r for r in mine if r.setting], algos, rows_of, reps, seed)
-        md += [ablation_sentence(options, rows, columns, cells), ""]
+        md += [ablation_sentence(options, rows, columns, cells, bench_of), ""]
         if plots and options != ("reward",):
             name = {"top_percent": "filter", "data_fraction": "data_size"}.get(options[0], "conditioning")
             pngs = plot_ablation(cells, rows, options, out / "ablations", name)
@@ -1106,10 +1106,20 @@ def mixed_budgets(runs) -> list[str]:
             "its own runs folder (benchmark.sh's defaults do).", ""]
 
 
-def ablation_sentence(options, rows, columns, cells) -> str:
-    """What the ablation's table shows, in one sentence computed from its cells, paired by seed."""
+def ablation_sentence(options, rows, columns, cells, bench_of) -> str:
+    """What the ablation's table shows, in one sentence computed from its cells, paired by seed; means
+    over datasets stay within one benchmark (a normalized score and a success rate do not average)."""
     def diff(row, a, va, b, vb):
         return paired_diff(cells, (row, a, va), (row, b, vb))
+
+    def mean_by_benchmark(label, difference):  # "D4RL: <label> +x over n datasets" per benchmark with any
+        parts = []
+        for bench in ("d4rl", "robomimic", "other"):
+            ds = [d for row in rows if bench_of[row] == bench and (d := difference(row)) is not None]
+            if ds:
+                name = BENCHMARKS[bench][0] if bench in BENCHMARKS else "other datasets"
+                parts.append(f"{label} {np.mean(ds):+.2f} over {len(ds)} {name} dataset{'s' * (len(ds) > 1)}")
+        return parts
 
     if options == ("reward",):
         counts = {}
@@ -1135,17 +1145,13 @@ def ablation_sentence(options, rows, columns, cells) -> str:
         parts = []
         for a in sorted({a for a, _ in columns}):
             for k in sorted({v[1] for aa, v in columns if aa == a}):
-                ds = [d for row in rows if (d := diff(row, a, (True, k), a, (False, k))) is not None]
-                if ds:
-                    parts.append(f"{a.upper()} K={k}: {np.mean(ds):+.2f} over {len(ds)} datasets")
+                parts += mean_by_benchmark(f"{a.upper()} K={k}:", lambda row: diff(row, a, (True, k), a, (False, k)))
         return ("Return conditioning minus none (final score, mean over datasets): " + "; ".join(parts) + "."
                 if parts else "No dataset has runs with and without return conditioning at the same K.")
     fractions = sorted({v[0] for _, v in columns})
     parts = []
     for f in fractions:
-        ds = [d for row in rows if (d := diff(row, "fbc", (f,), "dt", (f,))) is not None]
-        if ds:
-            parts.append(f"{100 * f:g}%: {np.mean(ds):+.2f} over {len(ds)} datasets")
+        parts += mean_by_benchmark(f"{100 * f:g}%:", lambda row: diff(row, "fbc", (f,), "dt", (f,)))
     return ("FBC − DT (final score, mean over datasets) by data fraction: " + "; ".join(parts) + "."
             if parts else "No dataset has FBC and DT runs at the same data fraction.")
 

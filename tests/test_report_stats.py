@@ -176,8 +176,9 @@ def test_ablation_runs_stay_out_of_the_paper_tables_and_get_their_sections(tmp_p
     ablations = md.split("## Ablations")[1]
     assert "DT − FBC (final score) is positive on 1 of 1 datasets with dense rewards, and on 0 of 1 with sparse ones." in ablations
     assert "Best top percent by final score per dataset; FBC: Hopper - Medium 50%." in ablations
-    assert "DT K=20: +20.00 over 1 datasets" in ablations
-    assert "FBC − DT (final score, mean over datasets) by data fraction: 10%: -10.00 over 1 datasets; 50%: +5.00" in ablations
+    assert "DT K=20: +20.00 over 1 sparsified D4RL dataset" in ablations
+    assert ("FBC − DT (final score, mean over datasets) by data fraction: 10%: -10.00 over 1 sparsified D4RL dataset; "
+            "50%: +5.00") in ablations
     assert "| Hopper - Medium |" in ablations and "FBC top 1%" in ablations
 
 
@@ -278,6 +279,17 @@ def test_an_ablation_that_mixes_budgets_says_so(tmp_path):
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "b"), bootstrap_reps=100, curves=False))
     section = md.split("### How much data (fraction of the trajectories)")[1]
     assert "**Mixed budgets**: FBC on Hopper - Medium: 1,000 steps × batch 100 and 2,000 steps × batch 100." in section
+
+
+def test_ablation_sentences_average_within_a_benchmark(tmp_path):
+    """A normalized score (×100) and a success rate (0–1) do not average: one mean per benchmark."""
+    root = tmp_path / "runs"
+    for dataset, with_return, without in (("hopper-medium", 50.0, 30.0), ("lift-mg", 0.6, 0.2)):
+        make_run(root, "dt", dataset, 0, with_return)
+        make_setting_run(root, "dt", dataset, 0, without, condition_on_return=False)
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
+    assert ("Return conditioning minus none (final score, mean over datasets): DT K=1: +0.40 over 1 robomimic (MG) "
+            "dataset; DT K=20: +20.00 over 1 sparsified D4RL dataset.") in md
 
 
 def test_no_ablation_section_without_ablation_runs(text):
