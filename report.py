@@ -1112,7 +1112,7 @@ def ablation_sentence(options, rows, columns, cells, bench_of) -> str:
     def diff(row, a, va, b, vb):
         return paired_diff(cells, (row, a, va), (row, b, vb))
 
-    def mean_by_benchmark(label, difference):  # "D4RL: <label> +x over n datasets" per benchmark with any
+    def mean_by_benchmark(label, difference):  # "<label> +x over n <benchmark> datasets", one per benchmark with any
         parts = []
         for bench in ("d4rl", "robomimic", "other"):
             ds = [d for row in rows if bench_of[row] == bench and (d := difference(row)) is not None]
