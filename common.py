@@ -53,8 +53,12 @@ D4RL_MAX_EPISODE_STEPS = 1000
 
 # dataset name -> (task folder in the robomimic repo, robosuite env name); -dense: the MG files with
 # robomimic's shaped per-step rewards, for --reward dense
-ROBOMIMIC_SETS = {"lift-mg": ("lift", "Lift"), "can-mg": ("can", "PickPlaceCan"),
-                  "lift-mg-dense": ("lift", "Lift"), "can-mg-dense": ("can", "PickPlaceCan")}
+ROBOMIMIC_SETS = {
+    "lift-mg": ("lift", "Lift"),
+    "can-mg": ("can", "PickPlaceCan"),
+    "lift-mg-dense": ("lift", "Lift"),
+    "can-mg-dense": ("can", "PickPlaceCan"),
+}
 ROBOMIMIC_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
 ROBOMIMIC_HORIZON = 400
 ROBOSUITE_CONTROL_FREQ = 20  # robosuite's default actions per second
@@ -115,8 +119,13 @@ def canonical_name(name: str) -> str:
     return base
 
 
-def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float = 30.0,
-             validate: Callable[[Path], object] | None = None) -> Path:
+def download(
+    url: str,
+    path: Path,
+    chunk_bytes: int = 1 << 20,
+    timeout_s: float = 30.0,
+    validate: Callable[[Path], object] | None = None,
+) -> Path:
     """Fetch `url` to `path` through `<path>.part`, resuming a previous partial transfer.
 
     The final name only ever holds a complete, valid file: it appears by an atomic rename once every
@@ -153,9 +162,10 @@ def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float 
             have, mode = 0, "wb"
             total = int(response.headers.get("Content-Length", 0))
         try:
-            with open(part, mode) as out, tqdm(
-                total=total or None, initial=have, unit="B", unit_scale=True, desc=path.name
-            ) as bar:
+            with (
+                open(part, mode) as out,
+                tqdm(total=total or None, initial=have, unit="B", unit_scale=True, desc=path.name) as bar,
+            ):
                 while chunk := response.read(chunk_bytes):
                     out.write(chunk)
                     bar.update(len(chunk))
@@ -166,9 +176,7 @@ def download(url: str, path: Path, chunk_bytes: int = 1 << 20, timeout_s: float 
             ) from None
     got = part.stat().st_size
     if total and got != total:
-        raise DatasetError(
-            f"download of {url} stopped at {got} of {total} bytes; run again to resume from {part}"
-        )
+        raise DatasetError(f"download of {url} stopped at {got} of {total} bytes; run again to resume from {part}")
     return _validate_and_rename(part, path, validate)
 
 
@@ -295,7 +303,7 @@ class OfflineDataset:
 
 
 def detect_layout(path: Path) -> str:
-    """"d4rl" or "robomimic" after checking the file opens, has the keys and consistent lengths."""
+    """ "d4rl" or "robomimic" after checking the file opens, has the keys and consistent lengths."""
     try:
         f = h5py.File(path, "r")
     except OSError as err:
@@ -363,7 +371,9 @@ def sparsify(rewards: np.ndarray, traj_starts: np.ndarray, traj_lengths: np.ndar
     return sparse
 
 
-def sparse_success_rewards(successes: np.ndarray, traj_starts: np.ndarray, traj_lengths: np.ndarray, n: int) -> np.ndarray:
+def sparse_success_rewards(
+    successes: np.ndarray, traj_starts: np.ndarray, traj_lengths: np.ndarray, n: int
+) -> np.ndarray:
     """Robomimic's sparse rewards: 1 on the last step of a successful trajectory, else 0."""
     sparse = np.zeros(n, dtype=np.float64)
     sparse[(traj_starts + traj_lengths - 1)[successes]] = 1.0
@@ -376,14 +386,16 @@ def _d4rl_env_id(path: Path, env: str | None, f: h5py.File) -> str:
     for family, (gym_name, _, _) in D4RL_ENVS.items():
         if env and re.fullmatch(f"{gym_name}-v[0-9]+", env):  # an explicit gymnasium id, kept as given
             return env
-        if choice.lower() == family or choice.lower().startswith(family + "_") or choice.lower().startswith(family + "-"):
+        if (
+            choice.lower() == family
+            or choice.lower().startswith(family + "_")
+            or choice.lower().startswith(family + "-")
+        ):
             return f"{gym_name}-{D4RL_ENV_VERSION}"
     if env is None and "env" in f.attrs:
         return _d4rl_env_id(path, str(f.attrs["env"]), f)
     families = ", ".join(D4RL_ENVS)
-    raise DatasetError(
-        f"cannot tell the env of {path}: pass --env ({families}, or a gymnasium id like Hopper-v5)"
-    )
+    raise DatasetError(f"cannot tell the env of {path}: pass --env ({families}, or a gymnasium id like Hopper-v5)")
 
 
 def _check_finite(path: Path, **arrays: np.ndarray) -> None:
@@ -407,9 +419,18 @@ def load_d4rl(path: Path, name: str, env: str | None = None, reward: str = "spar
     starts, lengths = trajectory_bounds(terminals | arrays["timeouts"].astype(bool))
     sparse = sparsify(arrays["rewards"], starts, lengths)
     return OfflineDataset(
-        name=name, benchmark="d4rl", env_id=env_id, observations=obs, actions=actions, next_observations=next_obs,
-        rewards=sparse if reward == "sparse" else arrays["rewards"].astype(np.float64), terminals=terminals,
-        traj_starts=starts, traj_lengths=lengths, traj_returns=sparse[starts + lengths - 1].copy(), reward=reward,
+        name=name,
+        benchmark="d4rl",
+        env_id=env_id,
+        observations=obs,
+        actions=actions,
+        next_observations=next_obs,
+        rewards=sparse if reward == "sparse" else arrays["rewards"].astype(np.float64),
+        terminals=terminals,
+        traj_starts=starts,
+        traj_lengths=lengths,
+        traj_returns=sparse[starts + lengths - 1].copy(),
+        reward=reward,
     )
 
 
@@ -427,33 +448,51 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
         for demo in demos:
             group = f["data"][demo]
             for k in ("obs", "next_obs"):
-                parts[k].append(np.concatenate([group[k][o][()].astype(np.float32) for o in ROBOMIMIC_OBS_KEYS], axis=1))
+                parts[k].append(
+                    np.concatenate([group[k][o][()].astype(np.float32) for o in ROBOMIMIC_OBS_KEYS], axis=1)
+                )
             for k in ("actions", "rewards", "dones"):
                 parts[k].append(group[k][()])
     lengths = np.array([len(a) for a in parts["actions"]], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     obs, next_obs = np.concatenate(parts["obs"]), np.concatenate(parts["next_obs"])
     actions = np.concatenate(parts["actions"]).astype(np.float32)
-    _check_finite(path, observations=obs, actions=actions, next_observations=next_obs,
-                  rewards=np.concatenate(parts["rewards"]))
+    _check_finite(
+        path, observations=obs, actions=actions, next_observations=next_obs, rewards=np.concatenate(parts["rewards"])
+    )
     successes = np.array([(r >= 1 - 1e-4).any() for r in parts["rewards"]])  # robosuite scales success to 1.0
     if reward == "dense" and all(np.isin(r, (0.0, 1.0)).all() for r in parts["rewards"]):
-        raise DatasetError(f"{path}: every reward is 0 or 1, a sparse file; --reward dense needs robomimic's shaped "
-                           "rewards (the low_dim_dense files: lift-mg-dense, can-mg-dense)")
+        raise DatasetError(
+            f"{path}: every reward is 0 or 1, a sparse file; --reward dense needs robomimic's shaped "
+            "rewards (the low_dim_dense files: lift-mg-dense, can-mg-dense)"
+        )
     # the evaluation env pays what the training rewards are: success only, or robosuite's shaped reward
     env_args["env_kwargs"]["reward_shaping"] = reward == "dense"
-    rewards = (sparse_success_rewards(successes, starts, lengths, len(obs)) if reward == "sparse"
-               else np.concatenate(parts["rewards"]).astype(np.float64))
+    rewards = (
+        sparse_success_rewards(successes, starts, lengths, len(obs))
+        if reward == "sparse"
+        else np.concatenate(parts["rewards"]).astype(np.float64)
+    )
     return OfflineDataset(
-        name=name, benchmark="robomimic", env_id=env_args["env_name"], observations=obs, actions=actions,
-        next_observations=next_obs, rewards=rewards, terminals=np.concatenate(parts["dones"]).astype(bool),
-        traj_starts=starts, traj_lengths=lengths, traj_returns=successes.astype(np.float64), env_args=env_args,
+        name=name,
+        benchmark="robomimic",
+        env_id=env_args["env_name"],
+        observations=obs,
+        actions=actions,
+        next_observations=next_obs,
+        rewards=rewards,
+        terminals=np.concatenate(parts["dones"]).astype(bool),
+        traj_starts=starts,
+        traj_lengths=lengths,
+        traj_returns=successes.astype(np.float64),
+        env_args=env_args,
         reward=reward,
     )
 
 
-def load_dataset(name_or_path: str, env: str | None = None, reward: str = "sparse", data_fraction: float = 1.0,
-                 seed: int = 0) -> OfflineDataset:
+def load_dataset(
+    name_or_path: str, env: str | None = None, reward: str = "sparse", data_fraction: float = 1.0, seed: int = 0
+) -> OfflineDataset:
     """Trajectories for a registered dataset name, a local .hdf5 file or a Minari dataset id, with
     sparse rewards (or the file's own, `reward="dense"`), all of them or a `data_fraction` of them
     drawn by `seed`.
@@ -502,8 +541,10 @@ def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
         ds = minari.load_dataset(dataset_id, download=True)
     except Exception as err:  # not local, and the remote unreachable or without it
         reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise DatasetError(f"Minari dataset {dataset_id} is not in {minari_root()} and could not be downloaded ({reason}); "
-                           f"run `minari download {dataset_id}` on a machine with internet and copy it there") from None
+        raise DatasetError(
+            f"Minari dataset {dataset_id} is not in {minari_root()} and could not be downloaded ({reason}); "
+            f"run `minari download {dataset_id}` on a machine with internet and copy it there"
+        ) from None
     finally:
         if hub_logging is not None:
             hub_logging.set_verbosity(hub_level)
@@ -511,7 +552,9 @@ def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
     for episode in ds.iterate_episodes():
         obs = np.asarray(episode.observations, dtype=np.float32)
         if obs.ndim != 2:
-            raise DatasetError(f"{dataset_id}: observations are not flat vectors (a dict or image space); not supported")
+            raise DatasetError(
+                f"{dataset_id}: observations are not flat vectors (a dict or image space); not supported"
+            )
         parts["obs"].append(obs[:-1])
         parts["next_obs"].append(obs[1:])
         parts["actions"].append(np.asarray(episode.actions, dtype=np.float32))
@@ -527,12 +570,23 @@ def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
     eval_env.close()
     metadata = ds.storage.metadata
     return OfflineDataset(
-        name=dataset_id.replace("/", "_"), benchmark="minari", env_id=env_id,
-        observations=arrays["obs"], actions=arrays["actions"], next_observations=arrays["next_obs"],
-        rewards=sparse if reward == "sparse" else arrays["rewards"], terminals=arrays["terminals"],
-        traj_starts=starts, traj_lengths=lengths, traj_returns=sparse[starts + lengths - 1].copy(), reward=reward,
-        env_args={"dataset_id": dataset_id, "ref_min_score": metadata.get("ref_min_score"),
-                  "ref_max_score": metadata.get("ref_max_score")},
+        name=dataset_id.replace("/", "_"),
+        benchmark="minari",
+        env_id=env_id,
+        observations=arrays["obs"],
+        actions=arrays["actions"],
+        next_observations=arrays["next_obs"],
+        rewards=sparse if reward == "sparse" else arrays["rewards"],
+        terminals=arrays["terminals"],
+        traj_starts=starts,
+        traj_lengths=lengths,
+        traj_returns=sparse[starts + lengths - 1].copy(),
+        reward=reward,
+        env_args={
+            "dataset_id": dataset_id,
+            "ref_min_score": metadata.get("ref_min_score"),
+            "ref_max_score": metadata.get("ref_max_score"),
+        },
     )
 
 
@@ -541,8 +595,9 @@ def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
 # ---------------------------------------------------------------------------------------------
 
 
-def make_eval_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray | None = None,
-                  render: bool = False) -> gym.Env:
+def make_eval_env(
+    benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray | None = None, render: bool = False
+) -> gym.Env:
     """One evaluation env of a dataset; given (some of) the data's observations, it is checked against
     them; with `render`, `env.render()` returns a VIDEO_SIZE x VIDEO_SIZE RGB frame."""
     obs_dim = None if observations is None else observations.shape[1]
@@ -553,8 +608,9 @@ def make_eval_env(benchmark: str, env_id: str, env_args: dict | None, observatio
     return make_robomimic_env(env_args, observations, render)
 
 
-def _make_batch_env(benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray,
-                    capture_video: bool, index: int) -> gym.Env:
+def _make_batch_env(
+    benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray, capture_video: bool, index: int
+) -> gym.Env:
     """Env `index` of an evaluation batch: the first is checked against `observations`, and records
     its episodes if `capture_video` (after one test frame, so a missing renderer fails before training)."""
     if index > 0 or not capture_video:
@@ -574,8 +630,10 @@ def _make_batch_env(benchmark: str, env_id: str, env_args: dict | None, observat
     finally:
         sys.unraisablehook = unraisable_hook
     if failure:
-        raise DatasetError(f"--capture-video: {env_id} cannot render offscreen ({failure}); on a headless machine "
-                           "use MUJOCO_GL=egl with EGL installed (Debian: apt-get install libegl1 libgl1)")
+        raise DatasetError(
+            f"--capture-video: {env_id} cannot render offscreen ({failure}); on a headless machine "
+            "use MUJOCO_GL=egl with EGL installed (Debian: apt-get install libegl1 libgl1)"
+        )
     return EpisodeRecorder(env)
 
 
@@ -631,8 +689,10 @@ def make_minari_env(env_args: dict, obs_dim: int | None = None, render: bool = F
     frames = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE) if render else {}
     env = minari.load_dataset(env_args["dataset_id"]).recover_environment(eval_env=True, **frames)
     if obs_dim is not None and env.observation_space.shape != (obs_dim,):
-        raise DatasetError(f"{env_args['dataset_id']}: its eval env's observations are {env.observation_space.shape}, "
-                           f"the data's ({obs_dim},)")
+        raise DatasetError(
+            f"{env_args['dataset_id']}: its eval env's observations are {env.observation_space.shape}, "
+            f"the data's ({obs_dim},)"
+        )
     return env
 
 
@@ -664,14 +724,22 @@ class RobosuiteEnv(gym.Env):
         # hard_reset stays on (robosuite's default): reloading the model at each reset is slower,
         # but a soft reset leaks state between episodes, and same seed must mean same episode
         kwargs.update(
-            has_renderer=False, has_offscreen_renderer=render, use_camera_obs=False,
-            use_object_obs=True, ignore_done=True, reward_shaping=self.dense, horizon=horizon,
+            has_renderer=False,
+            has_offscreen_renderer=render,
+            use_camera_obs=False,
+            use_object_obs=True,
+            ignore_done=True,
+            reward_shaping=self.dense,
+            horizon=horizon,
         )
         for key in ("camera_names", "camera_heights", "camera_widths", "camera_depths", "render_gpu_device_id"):
             kwargs.pop(key, None)
         self.env = robosuite.make(env_args["env_name"], **kwargs)
         self.horizon = horizon
-        self.metadata = {"render_modes": ["rgb_array"], "render_fps": kwargs.get("control_freq", ROBOSUITE_CONTROL_FREQ)}
+        self.metadata = {
+            "render_modes": ["rgb_array"],
+            "render_fps": kwargs.get("control_freq", ROBOSUITE_CONTROL_FREQ),
+        }
         low, high = self.env.action_spec
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32))
         obs_dim = len(self._flatten(self.env.reset()))
@@ -742,7 +810,9 @@ def make_robomimic_env(env_args: dict, observations: np.ndarray | None = None, r
     for _ in range(5):
         rows.append(env.step(env.action_space.sample())[0])
     env_obs, data_obs = np.stack(rows), observations[:: max(1, len(observations) // 500)]
-    if _relative_position_layout(env_obs[:, :3], env_obs[:, 9:]) != _relative_position_layout(data_obs[:, :3], data_obs[:, 9:]):
+    if _relative_position_layout(env_obs[:, :3], env_obs[:, 9:]) != _relative_position_layout(
+        data_obs[:, :3], data_obs[:, 9:]
+    ):
         raise DatasetError(
             f"the 'object' observation of the data is laid out differently from robosuite {env_args['env_name']}'s "
             "(robosuite 1.4 vs 1.5 data?): use a file made with robosuite 1.5"
@@ -829,8 +899,12 @@ class BatchedEnvs:
         self.envs, self.num_envs, self.name, self.workers = [], num_envs, name, []
         for w in range(workers):
             parent_end, child_end = context.Pipe()
-            process = context.Process(target=_env_worker, args=(child_end, make_env, list(range(w, num_envs, workers))),
-                                      daemon=True, name=f"eval-{name}-{w}")
+            process = context.Process(
+                target=_env_worker,
+                args=(child_end, make_env, list(range(w, num_envs, workers))),
+                daemon=True,
+                name=f"eval-{name}-{w}",
+            )
             process.start()
             child_end.close()  # so that the worker's death reads as end of file here
             self.workers.append((parent_end, process))
@@ -853,8 +927,10 @@ class BatchedEnvs:
                 self.close(wait=False)
                 if isinstance(value, DatasetError):
                     raise value
-                raise DatasetError(f"evaluation worker {w} of {self.name} (envs {envs}) {value}; "
-                                   "--eval-workers 0 steps the envs in this process")
+                raise DatasetError(
+                    f"evaluation worker {w} of {self.name} (envs {envs}) {value}; "
+                    "--eval-workers 0 steps the envs in this process"
+                )
             answers.append(value)
         return answers
 

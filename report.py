@@ -50,9 +50,13 @@ import tyro
 
 PAPER_ALGOS = ("bc", "cql", "dt", "fbc", "fdt")  # the paper's column order
 REGISTERED = {  # registered dataset name -> (table, row key)
-    **{f"{env}-{split}": ("d4rl", (env, split)) for env in ("halfcheetah", "hopper", "walker2d")
-       for split in ("medium", "medium-replay", "medium-expert")},
-    "lift-mg": ("robomimic", "lift"), "can-mg": ("robomimic", "can"),
+    **{
+        f"{env}-{split}": ("d4rl", (env, split))
+        for env in ("halfcheetah", "hopper", "walker2d")
+        for split in ("medium", "medium-replay", "medium-expert")
+    },
+    "lift-mg": ("robomimic", "lift"),
+    "can-mg": ("robomimic", "can"),
 }
 D4RL_FAMILIES = {"halfcheetah": "Half Cheetah", "hopper": "Hopper", "walker2d": "Walker"}
 D4RL_GROUPS = {"medium": "Medium", "medium-replay": "Medium-Replay", "medium-expert": "Medium-Expert"}
@@ -105,8 +109,12 @@ MINARI_ID = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)+-v[0-9]+")  # as comm
 
 def is_minari(arg: str) -> bool:
     """Whether a --dataset argument is a Minari dataset id (common.py's rule, less the file check)."""
-    return (not arg.endswith((".hdf5", ".h5")) and not arg.startswith(("/", ".", "~"))
-            and arg.lower().removesuffix("-v2") not in REGISTERED and MINARI_ID.fullmatch(arg) is not None)
+    return (
+        not arg.endswith((".hdf5", ".h5"))
+        and not arg.startswith(("/", ".", "~"))
+        and arg.lower().removesuffix("-v2") not in REGISTERED
+        and MINARI_ID.fullmatch(arg) is not None
+    )
 
 
 def dataset_name(arg: str) -> str:
@@ -155,8 +163,7 @@ def read_evals(path: Path) -> dict:
         return {}
     if not rows:
         return {}
-    return {key: np.array([float(r[key]) if r[key] not in ("", None) else np.nan for r in rows])
-            for key in rows[0]}
+    return {key: np.array([float(r[key]) if r[key] not in ("", None) else np.nan for r in rows]) for key in rows[0]}
 
 
 def load_runs(root: Path) -> tuple[list[Run], list[str]]:
@@ -177,8 +184,9 @@ def load_runs(root: Path) -> tuple[list[Run], list[str]]:
         except (KeyError, TypeError, ValueError):
             warnings.append(f"{folder}: no algo/dataset/seed in summary.json or config.json, left out")
             continue
-        run = Run(folder, algo, dataset, seed, config, summary, read_evals(folder / "evals.csv"),
-                  run_setting(config, dataset))
+        run = Run(
+            folder, algo, dataset, seed, config, summary, read_evals(folder / "evals.csv"), run_setting(config, dataset)
+        )
         key = (algo, dataset, seed, run.setting)
         if key in found:
             keep, drop = (run, found[key]) if run.finished and not found[key].finished else (found[key], run)
@@ -250,7 +258,9 @@ def assign_rows(runs: list[Run]) -> tuple[dict, list[str], list[str]]:
         rows[place] = names[0]
         for extra in names[1:]:
             other.append(extra)
-            notes.append(f"`{extra}` also fits row {row_label(*place)} (taken by `{names[0]}`): listed under Other datasets")
+            notes.append(
+                f"`{extra}` also fits row {row_label(*place)} (taken by `{names[0]}`): listed under Other datasets"
+            )
     return rows, sorted(other), notes
 
 
@@ -416,8 +426,16 @@ def table_budgets(table: Table, runs: list[Run], algos) -> dict:
     """algo -> the distinct budgets of its finished runs on the table's datasets, when they are not all
     the same across methods; {} when every method had the same (the paper sweep: nothing to say)."""
     datasets = {d for _, cells, _ in table.rows for c in cells.values() for d in c.datasets}
-    budgets = {a: sorted({b for r in runs if r.algo == a and r.dataset in datasets and r.finished
-                          and (b := run_budget(r)) is not None}) for a in algos}
+    budgets = {
+        a: sorted(
+            {
+                b
+                for r in runs
+                if r.algo == a and r.dataset in datasets and r.finished and (b := run_budget(r)) is not None
+            }
+        )
+        for a in algos
+    }
     budgets = {a: b for a, b in budgets.items() if b}
     return budgets if len({tuple(b) for b in budgets.values()}) > 1 else {}
 
@@ -427,13 +445,27 @@ def budget_line(budgets: dict) -> tuple[str, set]:
     samples = {a: max(steps * batch * k for steps, batch, k in b) for a, b in budgets.items()}
     steps_of = {a: max(steps for steps, _, _ in b) for a, b in budgets.items()}
     # 50 steps of batch 512 x 20 see half the samples of 10,000 steps of batch 100, and learn nothing
-    cost_only = {a for a in budgets if samples[a] < max(samples.values()) / 10 or steps_of[a] < max(steps_of.values()) / 10}
-    parts = [f"{a.upper()} " + " or ".join(f"{steps:,} steps × batch {batch}" + (f" × K {k}" if k > 1 else "")
-                                           for steps, batch, k in b) + f" = {samples[a]:,} samples" for a, b in budgets.items()]
-    legend = (" (cost only): under a tenth of the largest in gradient steps or in samples, a budget that measures "
-              "a method's cost, not what it can learn." if cost_only else "")
-    return ("Budgets differ between the methods of this table (gradient steps × batch × context length): "
-            + "; ".join(parts) + "." + legend), cost_only
+    cost_only = {
+        a for a in budgets if samples[a] < max(samples.values()) / 10 or steps_of[a] < max(steps_of.values()) / 10
+    }
+    parts = [
+        f"{a.upper()} "
+        + " or ".join(f"{steps:,} steps × batch {batch}" + (f" × K {k}" if k > 1 else "") for steps, batch, k in b)
+        + f" = {samples[a]:,} samples"
+        for a, b in budgets.items()
+    ]
+    legend = (
+        " (cost only): under a tenth of the largest in gradient steps or in samples, a budget that measures "
+        "a method's cost, not what it can learn."
+        if cost_only
+        else ""
+    )
+    return (
+        "Budgets differ between the methods of this table (gradient steps × batch × context length): "
+        + "; ".join(parts)
+        + "."
+        + legend
+    ), cost_only
 
 
 def table_markdown(table: Table, algos, expected: int, budgets: Optional[dict] = None) -> str:
@@ -455,12 +487,21 @@ def table_csv_rows(table: Table, algos, metric, expected):
     for label, cells, is_average in table.rows:
         for a in algos:
             c = cells[a]
-            yield {"table": table.name, "metric": metric, "row": label.strip("`"), "algo": a,
-                   "mean": "" if c.mean is None else c.mean, "std": "" if c.std is None else c.std,
-                   "n": "" if is_average else c.n, "expected_n": "" if is_average else expected,
-                   "unfinished": "" if is_average else c.unfinished,
-                   "datasets_covered": c.covered if is_average else "", "datasets_total": c.total if is_average else "",
-                   "bold": int(c.bold), "datasets": ";".join(c.datasets)}
+            yield {
+                "table": table.name,
+                "metric": metric,
+                "row": label.strip("`"),
+                "algo": a,
+                "mean": "" if c.mean is None else c.mean,
+                "std": "" if c.std is None else c.std,
+                "n": "" if is_average else c.n,
+                "expected_n": "" if is_average else expected,
+                "unfinished": "" if is_average else c.unfinished,
+                "datasets_covered": c.covered if is_average else "",
+                "datasets_total": c.total if is_average else "",
+                "bold": int(c.bold),
+                "datasets": ";".join(c.datasets),
+            }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -485,20 +526,40 @@ def cost_rows(runs, algos, reference="fbc"):
         if not mine:
             continue
         params = [int(r.summary["params"]) for r in mine]
-        steps = [r.config["epochs"] * r.config["steps_per_epoch"] if {"epochs", "steps_per_epoch"} <= r.config.keys()
-                 else float(r.summary["grad_steps_per_s"]) * float(r.summary["train_seconds"]) for r in mine]
-        row = {"algo": a, "runs": len(mine), "params_min": min(params), "params_max": max(params),
-               "grad_steps_per_run": float(np.mean(steps)),
-               "train_s_per_run": float(np.mean([float(r.summary["train_seconds"]) for r in mine])),
-               "eval_s_per_run": float(np.mean([float(r.summary.get("eval_seconds", np.nan)) for r in mine])),
-               "grad_steps_per_s": float(np.mean([float(r.summary["grad_steps_per_s"]) for r in mine]))}
+        steps = [
+            r.config["epochs"] * r.config["steps_per_epoch"]
+            if {"epochs", "steps_per_epoch"} <= r.config.keys()
+            else float(r.summary["grad_steps_per_s"]) * float(r.summary["train_seconds"])
+            for r in mine
+        ]
+        row = {
+            "algo": a,
+            "runs": len(mine),
+            "params_min": min(params),
+            "params_max": max(params),
+            "grad_steps_per_run": float(np.mean(steps)),
+            "train_s_per_run": float(np.mean([float(r.summary["train_seconds"]) for r in mine])),
+            "eval_s_per_run": float(np.mean([float(r.summary.get("eval_seconds", np.nan)) for r in mine])),
+            "grad_steps_per_s": float(np.mean([float(r.summary["grad_steps_per_s"]) for r in mine])),
+        }
         shared = sorted(d for (algo, d) in by if algo == a and (reference, d) in by)
         if shared and a != reference:
-            ratio = lambda key, inverse=False: float(np.mean([  # noqa: E731
-                (mean_of(reference, d, key) / mean_of(a, d, key)) if inverse else (mean_of(a, d, key) / mean_of(reference, d, key))
-                for d in shared]))
-            row.update(params_x_ref=ratio("params"), train_s_x_ref=ratio("train_seconds"),
-                       step_time_x_ref=ratio("grad_steps_per_s", inverse=True), ratio_datasets=len(shared))
+            ratio = lambda key, inverse=False: float(
+                np.mean(
+                    [  # noqa: E731
+                        (mean_of(reference, d, key) / mean_of(a, d, key))
+                        if inverse
+                        else (mean_of(a, d, key) / mean_of(reference, d, key))
+                        for d in shared
+                    ]
+                )
+            )
+            row.update(
+                params_x_ref=ratio("params"),
+                train_s_x_ref=ratio("train_seconds"),
+                step_time_x_ref=ratio("grad_steps_per_s", inverse=True),
+                ratio_datasets=len(shared),
+            )
         elif a == reference:
             row.update(params_x_ref=1.0, train_s_x_ref=1.0, step_time_x_ref=1.0, ratio_datasets=len(shared))
         rows.append(row)
@@ -510,8 +571,18 @@ def equal_time_sentence(runs: list[Run], algos, dataset: str, label: str) -> Opt
     (mean over its finished seeds): the paper's cost claim as a measured statement. The train time
     at an evaluation is the run's train_seconds x its share of the gradient steps (steps run at one
     speed)."""
-    mine = {a: [r for r in runs if r.algo == a and r.dataset == dataset and r.finished and "step" in r.evals
-                and {"epochs", "steps_per_epoch"} <= r.config.keys()] for a in algos}
+    mine = {
+        a: [
+            r
+            for r in runs
+            if r.algo == a
+            and r.dataset == dataset
+            and r.finished
+            and "step" in r.evals
+            and {"epochs", "steps_per_epoch"} <= r.config.keys()
+        ]
+        for a in algos
+    }
     mine = {a: rs for a, rs in mine.items() if rs}
     if len(mine) < 2:
         return None
@@ -522,30 +593,49 @@ def equal_time_sentence(runs: list[Run], algos, dataset: str, label: str) -> Opt
     for a, rs in mine.items():
         bests = []
         for r in rs:
-            clock = float(r.summary["train_seconds"]) * r.evals["step"] / (r.config["epochs"] * r.config["steps_per_epoch"])
+            clock = (
+                float(r.summary["train_seconds"]) * r.evals["step"] / (r.config["epochs"] * r.config["steps_per_epoch"])
+            )
             within = r.evals["score"][clock <= budget * (1 + 1e-9)]
             if len(within):
                 bests.append(float(within.max()))
-        parts.append(f"{a.upper()} {np.mean(bests):.2f}" + (f" (n={len(bests)})" if len(bests) != len(rs) else "")
-                     if bests else f"{a.upper()} — (no evaluation that early)")
-    return (f"{label}: within {budget:.0f} s of training ({shortest.upper()}'s total, the shortest), the best score "
-            f"reached: {', '.join(parts)} (mean over seeds).")
+        parts.append(
+            f"{a.upper()} {np.mean(bests):.2f}" + (f" (n={len(bests)})" if len(bests) != len(rs) else "")
+            if bests
+            else f"{a.upper()} — (no evaluation that early)"
+        )
+    return (
+        f"{label}: within {budget:.0f} s of training ({shortest.upper()}'s total, the shortest), the best score "
+        f"reached: {', '.join(parts)} (mean over seeds)."
+    )
 
 
 def cost_markdown(rows, reference="fbc") -> str:
     ref = reference.upper()
-    lines = [f"| Method | Runs | Parameters | Grad steps / run | Train s / run | Grad steps / s | Eval s / run "
-             f"| Params × {ref} | Train s × {ref} | Time per step × {ref} |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"| Method | Runs | Parameters | Grad steps / run | Train s / run | Grad steps / s | Eval s / run "
+        f"| Params × {ref} | Train s × {ref} | Time per step × {ref} |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        params = f"{r['params_min']:,}" if r["params_min"] == r["params_max"] else f"{r['params_min']:,}–{r['params_max']:,}"
+        params = (
+            f"{r['params_min']:,}" if r["params_min"] == r["params_max"] else f"{r['params_min']:,}–{r['params_max']:,}"
+        )
         ratios = [f"{r[k]:.2f}" if k in r else "—" for k in ("params_x_ref", "train_s_x_ref", "step_time_x_ref")]
-        lines.append(f"| {r['algo'].upper()} | {r['runs']} | {params} | {r['grad_steps_per_run']:,.0f} | "
-                     f"{r['train_s_per_run']:.1f} | {r['grad_steps_per_s']:.1f} | {r['eval_s_per_run']:.1f} | " + " | ".join(ratios) + " |")
-    lines += ["", f"Ratios are against {ref} on the datasets both ran (mean over those datasets). `Train s × {ref}` compares "
-              "the runs as they were budgeted; `Time per step × {ref}` (= {ref}'s grad steps/s ÷ the method's) is the "
-              "train wall-clock ratio at equal gradient steps, the paper's comparison (DT ≈ 3× FBC, params ≈ 2×)."
-              .replace("{ref}", ref)]
+        lines.append(
+            f"| {r['algo'].upper()} | {r['runs']} | {params} | {r['grad_steps_per_run']:,.0f} | "
+            f"{r['train_s_per_run']:.1f} | {r['grad_steps_per_s']:.1f} | {r['eval_s_per_run']:.1f} | "
+            + " | ".join(ratios)
+            + " |"
+        )
+    lines += [
+        "",
+        f"Ratios are against {ref} on the datasets both ran (mean over those datasets). `Train s × {ref}` compares "
+        "the runs as they were budgeted; `Time per step × {ref}` (= {ref}'s grad steps/s ÷ the method's) is the "
+        "train wall-clock ratio at equal gradient steps, the paper's comparison (DT ≈ 3× FBC, params ≈ 2×).".replace(
+            "{ref}", ref
+        ),
+    ]
     return "\n".join(lines)
 
 
@@ -581,9 +671,14 @@ def plot_curves(runs, algos, out: Path, expected: int) -> list[Path]:
     written = []
     for dataset in sorted({r.dataset for r in runs if r.finished}):
         place = classify(dataset)
-        ylabel = {"robomimic": "success rate", "d4rl": "D4RL normalized score"}.get(place[0] if place else None, "score")
+        ylabel = {"robomimic": "success rate", "d4rl": "D4RL normalized score"}.get(
+            place[0] if place else None, "score"
+        )
         title = f"{label_of[dataset]} ({dataset})" if dataset in label_of else dataset
-        for x_key, suffix, xlabel in (("step", "", "gradient steps"), ("wall_s", "_wallclock", "wall-clock seconds (train + eval)")):
+        for x_key, suffix, xlabel in (
+            ("step", "", "gradient steps"),
+            ("wall_s", "_wallclock", "wall-clock seconds (train + eval)"),
+        ):
             fig, ax = plt.subplots(figsize=(5, 3.5))
             drawn = False
             for i, a in enumerate(algos):
@@ -595,12 +690,16 @@ def plot_curves(runs, algos, out: Path, expected: int) -> list[Path]:
                 x = steps if x_key == "step" else wall
                 n = len([r for r in mine if "score" in r.evals])
                 color = COLORS.get(a, f"C{i}")
-                ax.plot(x, mean, label=a.upper() + (f" (n={n})" if n != expected else ""), color=color, marker="o", ms=3)
+                ax.plot(
+                    x, mean, label=a.upper() + (f" (n={n})" if n != expected else ""), color=color, marker="o", ms=3
+                )
                 if half is not None:
                     ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.2, lw=0)
                 drawn = True
             if drawn:
-                written.append(save_plot(fig, ax, out / f"{dataset}{suffix}.png", title=title, xlabel=xlabel, ylabel=ylabel))
+                written.append(
+                    save_plot(fig, ax, out / f"{dataset}{suffix}.png", title=title, xlabel=xlabel, ylabel=ylabel)
+                )
             plt.close(fig)
     return written
 
@@ -619,8 +718,10 @@ def save_plot(fig, ax, path: Path, legend_size: int = 8, **labels) -> Path:
 # Aggregate statistics (rliable)
 # ---------------------------------------------------------------------------------------------
 
-BENCHMARKS = {"d4rl": ("sparsified D4RL", "D4RL normalized score / 100", 100.0),
-              "robomimic": ("robomimic (MG)", "success rate", 1.0)}
+BENCHMARKS = {
+    "d4rl": ("sparsified D4RL", "D4RL normalized score / 100", 100.0),
+    "robomimic": ("robomimic (MG)", "success rate", 1.0),
+}
 COMPARISONS = (("fbc", "dt"), ("fbc", "fdt"), ("fdt", "dt"), ("fbc", "bc"), ("dt", "bc"), ("fbc", "cql"))
 AGGREGATES = ("IQM", "Mean", "Median", "Optimality gap")
 
@@ -628,6 +729,7 @@ AGGREGATES = ("IQM", "Mean", "Median", "Optimality gap")
 @dataclass
 class Scores:
     """One method's finished runs on a benchmark, seeds x datasets, as the stratified bootstrap takes them."""
+
     runs: list  # runs[k][j]: the k-th lowest seed's run on datasets[j]
     datasets: list
     left_out: list  # runs beyond the lowest common number of seeds
@@ -638,14 +740,19 @@ class Scores:
 
 def benchmark_scores(runs, algo, datasets) -> Optional[Scores]:
     """`algo`'s finished runs on those of `datasets` it has, the same (lowest) seeds on each."""
-    by_dataset = {d: sorted((r for r in runs if r.algo == algo and r.dataset == d and r.finished), key=lambda r: r.seed)
-                  for d in datasets}
+    by_dataset = {
+        d: sorted((r for r in runs if r.algo == algo and r.dataset == d and r.finished), key=lambda r: r.seed)
+        for d in datasets
+    }
     by_dataset = {d: rs for d, rs in by_dataset.items() if rs}
     if not by_dataset:
         return None
     n = min(len(rs) for rs in by_dataset.values())
-    return Scores([[rs[k] for rs in by_dataset.values()] for k in range(n)], list(by_dataset),
-                  [f"`{d}` seed {r.seed}" for d, rs in by_dataset.items() for r in rs[n:]])
+    return Scores(
+        [[rs[k] for rs in by_dataset.values()] for k in range(n)],
+        list(by_dataset),
+        [f"`{d}` seed {r.seed}" for d, rs in by_dataset.items() for r in rs[n:]],
+    )
 
 
 def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
@@ -743,8 +850,14 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
         plt.close(fig)
         pngs.append(path)
 
-    aggregate = lambda x: np.array([iqm(x)[0], metrics.aggregate_mean(x),  # noqa: E731
-                                    metrics.aggregate_median(x), metrics.aggregate_optimality_gap(x)])
+    aggregate = lambda x: np.array(
+        [
+            iqm(x)[0],
+            metrics.aggregate_mean(x),  # noqa: E731
+            metrics.aggregate_median(x),
+            metrics.aggregate_optimality_gap(x),
+        ]
+    )
     rows_of, _, _ = assign_rows(runs)
     md, pngs = [], []
     for bench, (title, unit, scale) in BENCHMARKS.items():
@@ -755,7 +868,9 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             continue
         md += [f"### {title}", ""]
         for a, sc in per_algo.items():
-            unfinished = [f"`{r.dataset}` seed {r.seed}" for r in runs if r.algo == a and r.dataset in datasets and not r.finished]
+            unfinished = [
+                f"`{r.dataset}` seed {r.seed}" for r in runs if r.algo == a and r.dataset in datasets and not r.finished
+            ]
             line = f"- {a.upper()}: {len(sc.runs) * len(sc.datasets)} runs, {len(sc.datasets)} of {len(datasets)} datasets × {len(sc.runs)} seeds"
             if len(sc.runs) < 2:
                 line += "; no CIs: one seed per dataset (the bootstrap resamples seeds within a dataset)"
@@ -766,20 +881,29 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             md.append(line)
         md.append("")
         bootstrapped = [a for a, sc in per_algo.items() if len(sc.runs) >= 2]
-        budgets = {a: sorted({b for row in sc.runs for r in row if (b := run_budget(r)) is not None})
-                   for a, sc in per_algo.items()}
+        budgets = {
+            a: sorted({b for row in sc.runs for r in row if (b := run_budget(r)) is not None})
+            for a, sc in per_algo.items()
+        }
         budgets = {a: b for a, b in budgets.items() if b}
         cost_only = budget_line(budgets)[1] if len({tuple(b) for b in budgets.values()}) > 1 else set()
 
         for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
             matrices = {a: sc.matrix(metric, scale) for a, sc in per_algo.items()}
             points, cis = intervals({a: matrices[a] for a in bootstrapped}, aggregate)
-            md += [f"**{heading.capitalize()}** ({unit}; 95% CIs)", "",
-                   "| Method | " + " | ".join(AGGREGATES) + " |", "|---|" + "---|" * len(AGGREGATES)]
+            md += [
+                f"**{heading.capitalize()}** ({unit}; 95% CIs)",
+                "",
+                "| Method | " + " | ".join(AGGREGATES) + " |",
+                "|---|" + "---|" * len(AGGREGATES),
+            ]
             for a, m in matrices.items():
                 point = points[a] if a in points else aggregate(m)
-                md.append(f"| {a.upper()} | " + " | ".join(
-                    estimate(point[i], cis[a][:, i] if a in cis else None) for i in range(len(AGGREGATES))) + " |")
+                md.append(
+                    f"| {a.upper()} | "
+                    + " | ".join(estimate(point[i], cis[a][:, i] if a in cis else None) for i in range(len(AGGREGATES)))
+                    + " |"
+                )
             md.append("")
 
             # probability of improvement, each pair on the datasets both ran
@@ -790,11 +914,18 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                 common = [d for d in per_algo[x].datasets if d in per_algo[y].datasets]
                 only = sorted(set(per_algo[x].datasets) ^ set(per_algo[y].datasets))
                 if only:
-                    notes.append(f"{x.upper()} vs {y.upper()} leaves out {', '.join(f'`{d}`' for d in only)} (run by one of them only)")
+                    notes.append(
+                        f"{x.upper()} vs {y.upper()} leaves out {', '.join(f'`{d}`' for d in only)} (run by one of them only)"
+                    )
                 if not common:
                     continue
                 sx, sy = benchmark_scores(runs, x, common), benchmark_scores(runs, y, common)
-                pairs[f"{x.upper()},{y.upper()}"] = (sx.matrix(metric, scale), sy.matrix(metric, scale), len(sx.runs), len(sy.runs))
+                pairs[f"{x.upper()},{y.upper()}"] = (
+                    sx.matrix(metric, scale),
+                    sy.matrix(metric, scale),
+                    len(sx.runs),
+                    len(sy.runs),
+                )
                 pair_datasets[f"{x.upper()},{y.upper()}"] = len(common)
             with_ci = {k: [v[0], v[1]] for k, v in pairs.items() if min(v[2], v[3]) >= 2}
             poi, poi_cis = intervals(with_ci, probability_of_improvement)
@@ -803,13 +934,19 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                 for key, (mx, my, _, _) in pairs.items():
                     point = poi[key] if key in poi else probability_of_improvement(mx, my)
                     ci = np.ravel(poi_cis[key]) if key in poi_cis else None
-                    md.append(f"| {key.replace(',', ' vs ')} | {pair_datasets[key]} | {estimate(float(np.squeeze(point)), ci)} |")
+                    md.append(
+                        f"| {key.replace(',', ' vs ')} | {pair_datasets[key]} | {estimate(float(np.squeeze(point)), ci)} |"
+                    )
                     if key == "FBC,DT":
-                        sentence = improvement_sentence("fbc", "dt", float(np.squeeze(point)), ci, title, heading, pair_datasets[key])
+                        sentence = improvement_sentence(
+                            "fbc", "dt", float(np.squeeze(point)), ci, title, heading, pair_datasets[key]
+                        )
                         if cost_only & {"fbc", "dt"}:  # the table's budget line, in the one sentence a reader quotes
-                            sentence += (f" But {' and '.join(sorted(a.upper() for a in cost_only & {'fbc', 'dt'}))} "
-                                         "trained on a cost-only budget (under a tenth of the largest), so this compares "
-                                         "budgets, not methods.")
+                            sentence += (
+                                f" But {' and '.join(sorted(a.upper() for a in cost_only & {'fbc', 'dt'}))} "
+                                "trained on a cost-only budget (under a tenth of the largest), so this compares "
+                                "budgets, not methods."
+                            )
                         sentences.append(sentence)
                 md.append("")
             md += [f"- {n}" for n in notes] + ([""] if notes else [])
@@ -818,22 +955,35 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             # plots: interval estimates, probability of improvement, performance profiles
             if points:
                 fig, _ = plot_utils.plot_interval_estimates(
-                    {a.upper(): v for a, v in points.items()}, {a.upper(): v for a, v in cis.items()},
-                    metric_names=AGGREGATES, algorithms=[a.upper() for a in points], xlabel=unit, xlabel_y_coordinate=-0.3,
-                    colors={a.upper(): COLORS.get(a, f"C{i}") for i, a in enumerate(points)})
+                    {a.upper(): v for a, v in points.items()},
+                    {a.upper(): v for a, v in cis.items()},
+                    metric_names=AGGREGATES,
+                    algorithms=[a.upper() for a in points],
+                    xlabel=unit,
+                    xlabel_y_coordinate=-0.3,
+                    colors={a.upper(): COLORS.get(a, f"C{i}") for i, a in enumerate(points)},
+                )
                 save(fig, f"{bench}_{metric}_intervals.png")
             if poi:
                 ax = plot_utils.plot_probability_of_improvement(poi, poi_cis)
                 save(ax.figure, f"{bench}_{metric}_improvement.png")
             if points:
                 taus = np.linspace(0.0, max(1.0, max(float(matrices[a].max()) for a in points)), 81)
-                profiles, profile_cis = intervals({a: matrices[a] for a in points},
-                                                  lambda s: performance_profile(s, taus))
+                profiles, profile_cis = intervals(
+                    {a: matrices[a] for a in points}, lambda s: performance_profile(s, taus)
+                )
                 fig, ax = plt.subplots(figsize=(5, 3.5))
-                plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=profile_cis, ax=ax,
-                                                     colors={a: COLORS.get(a, f"C{i}") for i, a in enumerate(profiles)},
-                                                     xlabel=f"{unit} (τ)", ylabel="fraction of runs > τ", labelsize=10,
-                                                     ticklabelsize=9)
+                plot_utils.plot_performance_profiles(
+                    profiles,
+                    taus,
+                    performance_profile_cis=profile_cis,
+                    ax=ax,
+                    colors={a: COLORS.get(a, f"C{i}") for i, a in enumerate(profiles)},
+                    xlabel=f"{unit} (τ)",
+                    ylabel="fraction of runs > τ",
+                    labelsize=10,
+                    ticklabelsize=9,
+                )
                 ax.legend(ax.get_lines(), [a.upper() for a in profiles], fontsize=8)
                 save(fig, f"{bench}_{metric}_profiles.png")
 
@@ -842,7 +992,10 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
         curves = {a: c for a, c in curves.items() if c is not None}
         if curves:
             iqms, iqm_cis = intervals({a: c[2] / scale for a, c in curves.items()}, iqm_per_step)
-            for x_index, suffix, xlabel in ((0, "steps", "gradient steps"), (1, "wallclock", "wall-clock seconds (train + eval)")):
+            for x_index, suffix, xlabel in (
+                (0, "steps", "gradient steps"),
+                (1, "wallclock", "wall-clock seconds (train + eval)"),
+            ):
                 fig, ax = plt.subplots(figsize=(5, 3.5))
                 for i, (a, c) in enumerate(curves.items()):
                     color = COLORS.get(a, f"C{i}")
@@ -869,8 +1022,13 @@ ABLATIONS = {  # section title -> the options it varies
 
 
 def setting_label(algo: str, options: tuple, values: dict) -> str:
-    labels = {"reward": lambda v: str(v), "top_percent": lambda v: f"top {v:g}%", "data_fraction": lambda v: f"{100 * v:g}%",
-              "condition_on_return": lambda v: "R̂" if v else "no R̂", "context_len": lambda v: f"K={v}"}
+    labels = {
+        "reward": lambda v: str(v),
+        "top_percent": lambda v: f"top {v:g}%",
+        "data_fraction": lambda v: f"{100 * v:g}%",
+        "condition_on_return": lambda v: "R̂" if v else "no R̂",
+        "context_len": lambda v: f"K={v}",
+    }
     return " ".join([algo.upper()] + [labels[option](values[option]) for option in options])
 
 
@@ -892,9 +1050,13 @@ def ablation_rows(runs) -> dict:
         if name not in taken:
             return f"`{name}`", "other", (0, 0, name)
         bench, key = taken[name]
-        order = ((list(D4RL_GROUPS).index(key[1]), list(D4RL_FAMILIES).index(key[0]), key[1]) if bench == "d4rl"
-                 else (0, list(ROBOMIMIC_TASKS).index(key), key))
+        order = (
+            (list(D4RL_GROUPS).index(key[1]), list(D4RL_FAMILIES).index(key[0]), key[1])
+            if bench == "d4rl"
+            else (0, list(ROBOMIMIC_TASKS).index(key), key)
+        )
         return row_label(bench, key), bench, order
+
     return {row_dataset(r): row(row_dataset(r)) for r in runs}
 
 
@@ -907,7 +1069,9 @@ def ablation_cells(runs, options, rows) -> tuple[dict, dict]:
         bench_of[row] = bench
         values = {**PAPER_SETTING, **dict(r.setting)}
         if "context_len" in options:  # the run's K, or (an older config) its benchmark's default
-            values.setdefault("context_len", r.config.get("context_len") or paper_context_len(r.config.get("benchmark", bench)))
+            values.setdefault(
+                "context_len", r.config.get("context_len") or paper_context_len(r.config.get("benchmark", bench))
+            )
         scores = cells.setdefault((row, r.algo, tuple(values[o] for o in options)), {})
         if r.finished:
             scores[r.seed] = float(r.summary["final_score"])
@@ -932,21 +1096,36 @@ def ablation_table(cells, groups, columns, options, extra=None, table_total=None
     average, then the total average if `table_total` (the datasets of the paper's whole table, D4RL's
     9) is given; a column per (method, setting). `groups`: [(average row's label, rows, the datasets
     the paper's group has)]; `extra`: (header, row -> cell) for one more column."""
-    fmt_scores = lambda v: f"{np.mean(list(v.values())):.2f} ± {np.std(list(v.values())):.2f} (n={len(v)})" if v else "—"  # noqa: E731
+    fmt_scores = lambda v: (
+        f"{np.mean(list(v.values())):.2f} ± {np.std(list(v.values())):.2f} (n={len(v)})" if v else "—"
+    )  # noqa: E731
 
     def average(label, rows, total):  # as Table 1's: "(k/N sets)" when it lacks some of the group's N
         cols = []
         for a, v in columns:
             means = [np.mean(list(cells[(row, a, v)].values())) for row in rows if cells.get((row, a, v))]
-            cols.append("—" if not means else f"{np.mean(means):.2f}" + (f" ({len(means)}/{total} sets)" if len(means) < total else ""))
+            cols.append(
+                "—"
+                if not means
+                else f"{np.mean(means):.2f}" + (f" ({len(means)}/{total} sets)" if len(means) < total else "")
+            )
         return f"| **{label}** | " + " | ".join(cols) + (" |" if not extra else " | |")
 
-    md = ["| Dataset | " + " | ".join(setting_label(a, options, dict(zip(options, v))) for a, v in columns)
-          + (f" | {extra[0]}" if extra else "") + " |", "|---|" + "---|" * (len(columns) + bool(extra))]
+    md = [
+        "| Dataset | "
+        + " | ".join(setting_label(a, options, dict(zip(options, v))) for a, v in columns)
+        + (f" | {extra[0]}" if extra else "")
+        + " |",
+        "|---|" + "---|" * (len(columns) + bool(extra)),
+    ]
     for label, rows, total in groups:
         for row in rows:
-            md.append(f"| {row} | " + " | ".join(fmt_scores(cells.get((row, a, v), {})) for a, v in columns)
-                      + (f" | {extra[1](row)}" if extra else "") + " |")
+            md.append(
+                f"| {row} | "
+                + " | ".join(fmt_scores(cells.get((row, a, v), {})) for a, v in columns)
+                + (f" | {extra[1](row)}" if extra else "")
+                + " |"
+            )
         md.append(average(label, rows, total))
     if table_total:
         md.append(average("Total Average", [row for _, rows, _ in groups for row in rows], table_total))
@@ -960,8 +1139,12 @@ def dense_aggregates(paper_runs, dense_runs, algos, rows_of, reps: int, seed: in
     md = []
     methods = [a for a in algos if a in {r.algo for r in dense_runs}]
     dense_rows = {rows_of[row_dataset(r)][0] for r in dense_runs}
-    in_rows = lambda runs, bench: [r for r in runs if rows_of[row_dataset(r)][1] == bench  # noqa: E731
-                                   and rows_of[row_dataset(r)][0] in dense_rows]
+    in_rows = lambda runs, bench: [
+        r
+        for r in runs
+        if rows_of[row_dataset(r)][1] == bench  # noqa: E731
+        and rows_of[row_dataset(r)][0] in dense_rows
+    ]
     for bench, (title, unit, scale) in BENCHMARKS.items():
         lines = []
         for mode, mode_runs in (("sparse", in_rows(paper_runs, bench)), ("dense", in_rows(dense_runs, bench))):
@@ -971,9 +1154,14 @@ def dense_aggregates(paper_runs, dense_runs, algos, rows_of, reps: int, seed: in
                 continue
             with_ci = {a: sc.matrix("final", scale) for a, sc in per_algo.items() if len(sc.runs) >= 2}
             points, cis = interval_estimates(with_ci, iqm, reps, seed)
-            cells = [estimate(float(points[a][0]), cis[a][:, 0]) if a in points  # no CI with one seed
-                     else estimate(float(iqm(per_algo[a].matrix("final", scale))[0])) if a in per_algo else "—"
-                     for a in methods]
+            cells = [
+                estimate(float(points[a][0]), cis[a][:, 0])
+                if a in points  # no CI with one seed
+                else estimate(float(iqm(per_algo[a].matrix("final", scale))[0]))
+                if a in per_algo
+                else "—"
+                for a in methods
+            ]
             poi = "—"
             if "dt" in per_algo and "fbc" in per_algo:
                 common = [d for d in per_algo["dt"].datasets if d in per_algo["fbc"].datasets]
@@ -988,10 +1176,19 @@ def dense_aggregates(paper_runs, dense_runs, algos, rows_of, reps: int, seed: in
             seeds = min(len(sc.runs) for sc in per_algo.values())
             lines.append(f"| {mode} | {len(datasets)} × {seeds} | " + " | ".join(cells) + f" | {poi} |")
         if lines:
-            md += [f"Aggregates on {title.removeprefix('sparsified ')} (final {unit}; 95% CIs where every dataset has 2 seeds or more, "
-                   f"{reps} bootstrap repetitions, seed {seed}; the sparse runs of the datasets that have dense ones):", "",
-                   "| Rewards | Datasets × seeds | " + " | ".join(f"IQM {a.upper()}" for a in methods) + " | P(DT > FBC) |",
-                   "|---|---|" + "---|" * (len(methods) + 1)] + lines + [""]
+            md += (
+                [
+                    f"Aggregates on {title.removeprefix('sparsified ')} (final {unit}; 95% CIs where every dataset has 2 seeds or more, "
+                    f"{reps} bootstrap repetitions, seed {seed}; the sparse runs of the datasets that have dense ones):",
+                    "",
+                    "| Rewards | Datasets × seeds | "
+                    + " | ".join(f"IQM {a.upper()}" for a in methods)
+                    + " | P(DT > FBC) |",
+                    "|---|---|" + "---|" * (len(methods) + 1),
+                ]
+                + lines
+                + [""]
+            )
     return md
 
 
@@ -1004,8 +1201,11 @@ def plot_ablation(cells, rows, options, out: Path, name: str) -> list[Path]:
     import matplotlib.pyplot as plt
 
     x_option = options[-1]  # top_percent, data_fraction, or context_len (beside condition_on_return)
-    xlabel = {"top_percent": "top percent of trajectories kept", "data_fraction": "percent of the trajectories",
-              "context_len": "context length K"}[x_option]
+    xlabel = {
+        "top_percent": "top percent of trajectories kept",
+        "data_fraction": "percent of the trajectories",
+        "context_len": "context length K",
+    }[x_option]
     scale = 100.0 if x_option == "data_fraction" else 1.0
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -1023,22 +1223,38 @@ def plot_ablation(cells, rows, options, out: Path, name: str) -> list[Path]:
             x = np.array(sorted(xs))
             mean = np.array([np.mean(xs[k]) for k in x])
             n = np.array([len(xs[k]) for k in x])
-            half = np.array([1.96 * np.std(xs[k], ddof=1) / math.sqrt(len(xs[k])) if len(xs[k]) > 1 else 0.0 for k in x])
-            label = setting_label(a, tuple(o for o, _ in rest), dict(rest)) + (f" (n={n.min()}–{n.max()})" if n.min() != n.max() else f" (n={n[0]})")
+            half = np.array(
+                [1.96 * np.std(xs[k], ddof=1) / math.sqrt(len(xs[k])) if len(xs[k]) > 1 else 0.0 for k in x]
+            )
+            label = setting_label(a, tuple(o for o, _ in rest), dict(rest)) + (
+                f" (n={n.min()}–{n.max()})" if n.min() != n.max() else f" (n={n[0]})"
+            )
             color = COLORS.get(a, f"C{i}")  # the method's color; without returns dashed
-            ax.plot(x, mean, marker="o", ms=3, label=label, color=color, ls="-" if dict(rest).get("condition_on_return", True) else "--")
+            ax.plot(
+                x,
+                mean,
+                marker="o",
+                ms=3,
+                label=label,
+                color=color,
+                ls="-" if dict(rest).get("condition_on_return", True) else "--",
+            )
             ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.2, lw=0)
         ax.set_xscale("log")
         ticks = sorted({k for xs in series.values() for k in xs})
         ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
         ax.minorticks_off()
         path = out / f"{name}__{re.sub(r'[^a-z0-9]+', '_', row.lower()).strip('_')}.png"
-        written.append(save_plot(fig, ax, path, legend_size=7, title=row.strip("`"), xlabel=xlabel, ylabel="final score"))
+        written.append(
+            save_plot(fig, ax, path, legend_size=7, title=row.strip("`"), xlabel=xlabel, ylabel="final score")
+        )
         plt.close(fig)
     return written
 
 
-def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, seed: int, plots: bool = True) -> list[str]:
+def ablation_section(
+    paper_runs, ablation_runs, algos, out: Path, reps: int, seed: int, plots: bool = True
+) -> list[str]:
     """Per ablation: final score (mean ± std over finished seeds) per dataset and (method, setting), the
     paper's setting included, in the paper's per-benchmark table layout; plots of score against the
     swept value; the dense section's aggregate CIs; and one sentence computed from the numbers."""
@@ -1052,33 +1268,64 @@ def ablation_section(paper_runs, ablation_runs, algos, out: Path, reps: int, see
         cells, bench_of = ablation_cells(pool, options, rows_of)
         swept, _ = ablation_cells(mine, options, rows_of)
         row_order = {label: key for label, _, key in rows_of.values()}
-        rows = sorted({row for row, _, _ in swept}, key=row_order.get)  # the datasets the ablation ran on, the paper's order
+        rows = sorted(
+            {row for row, _, _ in swept}, key=row_order.get
+        )  # the datasets the ablation ran on, the paper's order
         cells = {k: v for k, v in cells.items() if k[0] in rows}
         order = lambda v: tuple(x != PAPER_SETTING["reward"] for x in v) if options == ("reward",) else v  # noqa: E731
-        columns = sorted({(a, v) for _, a, v in cells}, key=lambda c: (algos.index(c[0]) if c[0] in algos else 99, order(c[1])))
+        columns = sorted(
+            {(a, v) for _, a, v in cells}, key=lambda c: (algos.index(c[0]) if c[0] in algos else 99, order(c[1]))
+        )
         extra = None
         if options == ("reward",):
+
             def dt_minus_fbc(row):
                 d = [paired_diff(cells, (row, "dt", (m,)), (row, "fbc", (m,))) for m in ("sparse", "dense")]
                 return " / ".join("—" if x is None else f"{x:+.2f}" for x in d)
+
             extra = ("DT − FBC (sparse / dense)", dt_minus_fbc)
-        md += [f"### {title}", "", "Final score, mean ± std over the finished seeds (n). Differences and the best "
-               "setting below compare cells on the seeds they share.", ""]
+        md += [
+            f"### {title}",
+            "",
+            "Final score, mean ± std over the finished seeds (n). Differences and the best "
+            "setting below compare cells on the seeds they share.",
+            "",
+        ]
         md += mixed_budgets([(label, r) for r in pool if (label := rows_of[row_dataset(r)][0]) in rows])
         for bench in ("d4rl", "robomimic", "other"):
             bench_rows = [row for row in rows if bench_of[row] == bench]
             if bench_rows:
                 if bench == "d4rl":  # Table 1: each split's rows and average (of its 3), then the total (of 9)
-                    groups = [(f"{D4RL_GROUPS[split]} Average", [row for row in bench_rows if row_order[row][2] == split],
-                               len(D4RL_FAMILIES)) for split in D4RL_GROUPS]
+                    groups = [
+                        (
+                            f"{D4RL_GROUPS[split]} Average",
+                            [row for row in bench_rows if row_order[row][2] == split],
+                            len(D4RL_FAMILIES),
+                        )
+                        for split in D4RL_GROUPS
+                    ]
                     groups = [g for g in groups if g[1]]
                 else:
-                    groups = [("Average", bench_rows, len(ROBOMIMIC_TASKS) if bench == "robomimic" else len(bench_rows))]
-                heading = "D4RL, sparsified and dense" if bench == "d4rl" and options == ("reward",) else (
-                    BENCHMARKS[bench][0] if bench in BENCHMARKS else "Other datasets")
-                md += ([f"{heading}:", ""]
-                       + ablation_table(cells, groups, columns, options, extra,
-                                        len(D4RL_FAMILIES) * len(D4RL_GROUPS) if bench == "d4rl" else None) + [""])
+                    groups = [
+                        ("Average", bench_rows, len(ROBOMIMIC_TASKS) if bench == "robomimic" else len(bench_rows))
+                    ]
+                heading = (
+                    "D4RL, sparsified and dense"
+                    if bench == "d4rl" and options == ("reward",)
+                    else (BENCHMARKS[bench][0] if bench in BENCHMARKS else "Other datasets")
+                )
+                md += (
+                    [f"{heading}:", ""]
+                    + ablation_table(
+                        cells,
+                        groups,
+                        columns,
+                        options,
+                        extra,
+                        len(D4RL_FAMILIES) * len(D4RL_GROUPS) if bench == "d4rl" else None,
+                    )
+                    + [""]
+                )
         if options == ("reward",):
             md += dense_aggregates(paper_runs, [r for r in mine if r.setting], algos, rows_of, reps, seed)
         md += [ablation_sentence(options, rows, columns, cells, bench_of), ""]
@@ -1100,15 +1347,21 @@ def mixed_budgets(runs) -> list[str]:
     mixed = {key: sorted(b) for key, b in sorted(budgets.items()) if len(b) > 1}
     if not mixed:
         return []
-    parts = [f"{a.upper()} on {row}: " + " and ".join(f"{steps:,} steps × batch {batch}" for steps, batch in b)
-             for (a, row), b in mixed.items()]
-    return [f"**Mixed budgets**: {'; '.join(parts)}. These settings differ in their budget too; give each budget "
-            "its own runs folder (benchmark.sh's defaults do).", ""]
+    parts = [
+        f"{a.upper()} on {row}: " + " and ".join(f"{steps:,} steps × batch {batch}" for steps, batch in b)
+        for (a, row), b in mixed.items()
+    ]
+    return [
+        f"**Mixed budgets**: {'; '.join(parts)}. These settings differ in their budget too; give each budget "
+        "its own runs folder (benchmark.sh's defaults do).",
+        "",
+    ]
 
 
 def ablation_sentence(options, rows, columns, cells, bench_of) -> str:
     """What the ablation's table shows, in one sentence computed from its cells, paired by seed; means
     over datasets stay within one benchmark (a normalized score and a success rate do not average)."""
+
     def diff(row, a, va, b, vb):
         return paired_diff(cells, (row, a, va), (row, b, vb))
 
@@ -1128,8 +1381,10 @@ def ablation_sentence(options, rows, columns, cells, bench_of) -> str:
             counts[mode] = (sum(d > 0 for d in signs), len(signs))
         if not counts["dense"][1] and not counts["sparse"][1]:
             return "No dataset has both DT and FBC runs to compare."
-        return (f"DT − FBC (final score) is positive on {counts['dense'][0]} of {counts['dense'][1]} datasets with dense "
-                f"rewards, and on {counts['sparse'][0]} of {counts['sparse'][1]} with sparse ones.")
+        return (
+            f"DT − FBC (final score) is positive on {counts['dense'][0]} of {counts['dense'][1]} datasets with dense "
+            f"rewards, and on {counts['sparse'][0]} of {counts['sparse'][1]} with sparse ones."
+        )
     if options == ("top_percent",):
         parts = []
         for a in sorted({a for a, _ in columns}):
@@ -1146,14 +1401,20 @@ def ablation_sentence(options, rows, columns, cells, bench_of) -> str:
         for a in sorted({a for a, _ in columns}):
             for k in sorted({v[1] for aa, v in columns if aa == a}):
                 parts += mean_by_benchmark(f"{a.upper()} K={k}:", lambda row: diff(row, a, (True, k), a, (False, k)))
-        return ("Return conditioning minus none (final score, mean over datasets): " + "; ".join(parts) + "."
-                if parts else "No dataset has runs with and without return conditioning at the same K.")
+        return (
+            "Return conditioning minus none (final score, mean over datasets): " + "; ".join(parts) + "."
+            if parts
+            else "No dataset has runs with and without return conditioning at the same K."
+        )
     fractions = sorted({v[0] for _, v in columns})
     parts = []
     for f in fractions:
         parts += mean_by_benchmark(f"{100 * f:g}%:", lambda row: diff(row, "fbc", (f,), "dt", (f,)))
-    return ("FBC − DT (final score, mean over datasets) by data fraction: " + "; ".join(parts) + "."
-            if parts else "No dataset has FBC and DT runs at the same data fraction.")
+    return (
+        "FBC − DT (final score, mean over datasets) by data fraction: " + "; ".join(parts) + "."
+        if parts
+        else "No dataset has FBC and DT runs at the same data fraction."
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1163,12 +1424,18 @@ def ablation_sentence(options, rows, columns, cells, bench_of) -> str:
 
 def status_markdown(runs, warnings, notes) -> str:
     lines = []
-    for (a, d) in sorted({(r.algo, r.dataset) for r in runs}):
+    for a, d in sorted({(r.algo, r.dataset) for r in runs}):
         mine = [r for r in runs if r.algo == a and r.dataset == d]
         done = [r.seed for r in mine if r.finished]
-        partial = [f"{r.seed} (epoch {int(r.evals['epoch'][-1]) if 'epoch' in r.evals else 0}/{r.config.get('epochs', '?')})"
-                   for r in mine if not r.finished]
-        lines.append(f"- {a.upper()} `{d}`: finished seeds {done or '—'}" + (f"; unfinished {', '.join(partial)}" if partial else ""))
+        partial = [
+            f"{r.seed} (epoch {int(r.evals['epoch'][-1]) if 'epoch' in r.evals else 0}/{r.config.get('epochs', '?')})"
+            for r in mine
+            if not r.finished
+        ]
+        lines.append(
+            f"- {a.upper()} `{d}`: finished seeds {done or '—'}"
+            + (f"; unfinished {', '.join(partial)}" if partial else "")
+        )
     return "\n".join(lines + [f"- note: {n}" for n in notes] + [f"- warning: {w}" for w in warnings])
 
 
@@ -1178,28 +1445,56 @@ def main(args: Args) -> str:
     ablation_runs = [r for r in runs if r.setting]  # the paper's tables hold the paper's setting only
     runs = [r for r in runs if not r.setting]
     present = {r.algo for r in runs + ablation_runs}
-    algos = list(args.algos) if args.algos else [a for a in PAPER_ALGOS if a in present] + sorted(present - set(PAPER_ALGOS))
+    algos = (
+        list(args.algos)
+        if args.algos
+        else [a for a in PAPER_ALGOS if a in present] + sorted(present - set(PAPER_ALGOS))
+    )
     out.mkdir(parents=True, exist_ok=True)
     finished = sum(r.finished for r in runs)
-    md = [f"# Results of `{root}`", "",
-          f"{finished} finished and {len(runs) - finished} unfinished runs. Each cell: mean ± std over seeds "
-          f"(population std) of the finished runs; `(n=k)` when a cell has k ≠ {args.expected_seeds} seeds, "
-          "`+k unfinished` for runs without summary.json (not averaged in), `—` for none. Averages: mean of the "
-          "per-dataset means ± mean of the per-dataset stds; `(k/N sets)` when it lacks some of its N datasets. "
-          "Bold: best mean of the row."
-          + (f" {len(ablation_runs)} runs of ablation settings are not in these tables (section Ablations)."
-             if ablation_runs else ""), ""]
+    md = [
+        f"# Results of `{root}`",
+        "",
+        f"{finished} finished and {len(runs) - finished} unfinished runs. Each cell: mean ± std over seeds "
+        f"(population std) of the finished runs; `(n=k)` when a cell has k ≠ {args.expected_seeds} seeds, "
+        "`+k unfinished` for runs without summary.json (not averaged in), `—` for none. Averages: mean of the "
+        "per-dataset means ± mean of the per-dataset stds; `(k/N sets)` when it lacks some of its N datasets. "
+        "Bold: best mean of the row."
+        + (
+            f" {len(ablation_runs)} runs of ablation settings are not in these tables (section Ablations)."
+            if ablation_runs
+            else ""
+        ),
+        "",
+    ]
     csv_rows = []
     if not algos:
         md.append("No runs found.")
     for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
         for table in build_tables(runs, algos, metric) if algos else []:
-            md += [f"## {table.title} — {heading}", "",
-                   table_markdown(table, algos, args.expected_seeds, table_budgets(table, runs, algos)), ""]
+            md += [
+                f"## {table.title} — {heading}",
+                "",
+                table_markdown(table, algos, args.expected_seeds, table_budgets(table, runs, algos)),
+                "",
+            ]
             csv_rows += list(table_csv_rows(table, algos, metric, args.expected_seeds))
     with open(out / "tables.csv", "w", newline="") as f:
-        fields = ["table", "metric", "row", "algo", "mean", "std", "n", "expected_n", "unfinished",
-                  "datasets_covered", "datasets_total", "bold", "datasets"]
+        fields = [
+            "table",
+            "metric",
+            "row",
+            "algo",
+            "mean",
+            "std",
+            "n",
+            "expected_n",
+            "unfinished",
+            "datasets_covered",
+            "datasets_total",
+            "bold",
+            "datasets",
+        ]
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(csv_rows)
@@ -1207,34 +1502,65 @@ def main(args: Args) -> str:
     if runs:
         aggregate_md, _ = aggregate_section(runs, algos, out, args.bootstrap_reps, args.bootstrap_seed)
         if aggregate_md:
-            md += ["## Aggregate statistics", "",
-                   "Agarwal et al. (2021), computed with `rliable`: per benchmark, each method over all its finished "
-                   "(dataset, seed) runs; 95% stratified-bootstrap CIs (seeds resampled within each dataset, "
-                   f"{args.bootstrap_reps} repetitions, seed {args.bootstrap_seed}). IQM: mean of the middle 50% of runs; "
-                   "optimality gap: mean shortfall below 1 (lower is better); P(X > Y): the probability that a run of X "
-                   "scores above a run of Y on the same dataset, averaged over the datasets both ran. "
-                   "Plots in `aggregates/`.", ""] + aggregate_md
+            md += [
+                "## Aggregate statistics",
+                "",
+                "Agarwal et al. (2021), computed with `rliable`: per benchmark, each method over all its finished "
+                "(dataset, seed) runs; 95% stratified-bootstrap CIs (seeds resampled within each dataset, "
+                f"{args.bootstrap_reps} repetitions, seed {args.bootstrap_seed}). IQM: mean of the middle 50% of runs; "
+                "optimality gap: mean shortfall below 1 (lower is better); P(X > Y): the probability that a run of X "
+                "scores above a run of Y on the same dataset, averaged over the datasets both ran. "
+                "Plots in `aggregates/`.",
+                "",
+            ] + aggregate_md
             md += [f"![{p.stem}](aggregates/{p.name})" for p in sorted((out / "aggregates").glob("*.png"))] + [""]
 
     if ablation_runs:
-        md += ["## Ablations", "", "Runs of benchmark.sh's ablation profiles (by their config.json), beside the "
-               "paper-setting runs of the same methods.", ""] + ablation_section(
-                   runs, ablation_runs, algos, out, args.bootstrap_reps, args.bootstrap_seed, args.curves)
+        md += [
+            "## Ablations",
+            "",
+            "Runs of benchmark.sh's ablation profiles (by their config.json), beside the "
+            "paper-setting runs of the same methods.",
+            "",
+        ] + ablation_section(runs, ablation_runs, algos, out, args.bootstrap_reps, args.bootstrap_seed, args.curves)
 
     costs = cost_rows(runs, algos)
     if costs:
         md += ["## Cost", "", cost_markdown(costs), ""]
     rows_of, _, _ = assign_rows(runs)
     label_of = {dataset: row_label(*place) for place, dataset in rows_of.items()}
-    sentences = [s for d in sorted({r.dataset for r in runs if r.finished})
-                 if (s := equal_time_sentence(runs, algos, d, label_of.get(d, f"`{d}`")))]
+    sentences = [
+        s
+        for d in sorted({r.dataset for r in runs if r.finished})
+        if (s := equal_time_sentence(runs, algos, d, label_of.get(d, f"`{d}`")))
+    ]
     if sentences:
-        md += ["## Equal training time", "",
-               "What each method reached in the training time of the fastest one (the paper's cost claim, measured; "
-               "the wall-clock curves show the whole race).", ""] + [f"- {s}" for s in sentences] + [""]
+        md += (
+            [
+                "## Equal training time",
+                "",
+                "What each method reached in the training time of the fastest one (the paper's cost claim, measured; "
+                "the wall-clock curves show the whole race).",
+                "",
+            ]
+            + [f"- {s}" for s in sentences]
+            + [""]
+        )
     with open(out / "cost.csv", "w", newline="") as f:
-        fields = ["algo", "runs", "params_min", "params_max", "grad_steps_per_run", "train_s_per_run", "eval_s_per_run",
-                  "grad_steps_per_s", "params_x_ref", "train_s_x_ref", "step_time_x_ref", "ratio_datasets"]
+        fields = [
+            "algo",
+            "runs",
+            "params_min",
+            "params_max",
+            "grad_steps_per_run",
+            "train_s_per_run",
+            "eval_s_per_run",
+            "grad_steps_per_s",
+            "params_x_ref",
+            "train_s_x_ref",
+            "step_time_x_ref",
+            "ratio_datasets",
+        ]
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(costs)

@@ -262,7 +262,8 @@ class CQL:
             td_target = rewards + (1.0 - dones) * a.discount * target_q
             # ... plus the conservative penalty over actions sampled uniformly, and from pi at s and at s'
             random_actions = self.act_low + (self.act_high - self.act_low) * torch.rand(
-                (len(obs), n, len(self.act_low)), device=obs.device, generator=generator)
+                (len(obs), n, len(self.act_low)), device=obs.device, generator=generator
+            )
             current_actions, log_pi_current = self.actor(obs, generator, n)  # (B, N, act_dim), (B, N)
             next_sampled_actions, log_pi_next = self.actor(next_obs, generator, n)
         all_actions = torch.cat([actions.unsqueeze(1), random_actions, current_actions, next_sampled_actions], 1)
@@ -273,7 +274,9 @@ class CQL:
         if a.cql_lagrange:  # alpha_prime grows while the gap exceeds the threshold, shrinks below it
             alpha_prime = self.log_alpha_prime.exp().clamp(0.0, 1e6)
             penalty = alpha_prime.detach() * a.cql_min_q_weight * (gap - a.cql_target_action_gap)
-            alpha_prime_loss = -0.5 * (alpha_prime * a.cql_min_q_weight * (gap.detach() - a.cql_target_action_gap)).sum()
+            alpha_prime_loss = (
+                -0.5 * (alpha_prime * a.cql_min_q_weight * (gap.detach() - a.cql_target_action_gap)).sum()
+            )
         else:
             alpha_prime = torch.zeros_like(self.log_alpha_prime)
             penalty = a.cql_min_q_weight * gap
@@ -299,16 +302,22 @@ class CQL:
             with torch.no_grad():
                 for target, online in zip(self.target_critic.parameters(), self.critic.parameters()):
                     target.lerp_(online, a.soft_target_update_rate)
-        return torch.stack([td_loss[0], td_loss[1], gap[0], gap[1], actor_loss, alpha, alpha_prime, q_data.mean()]).detach()
+        return torch.stack(
+            [td_loss[0], td_loss[1], gap[0], gap[1], actor_loss, alpha, alpha_prime, q_data.mean()]
+        ).detach()
 
     def state_dict(self):
         return {
-            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
             "target_critic": self.target_critic.state_dict(),
-            "log_alpha": self.log_alpha.detach().clone(), "log_alpha_prime": self.log_alpha_prime.detach().clone(),
-            "actor_optimizer": self.actor_optimizer.state_dict(), "critic_optimizer": self.critic_optimizer.state_dict(),
+            "log_alpha": self.log_alpha.detach().clone(),
+            "log_alpha_prime": self.log_alpha_prime.detach().clone(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
             "alpha_optimizer": self.alpha_optimizer.state_dict(),
-            "alpha_prime_optimizer": self.alpha_prime_optimizer.state_dict(), "num_updates": self.num_updates,
+            "alpha_prime_optimizer": self.alpha_prime_optimizer.state_dict(),
+            "num_updates": self.num_updates,
         }
 
     def load_state_dict(self, state):
@@ -385,12 +394,15 @@ def main(args: Args):
     device = torch.device(args.device)
 
     # Data: sparse-reward transitions (common.py) -> normalized tensors on the device
-    data = common.load_dataset(args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction,
-                               seed=args.seed)
+    data = common.load_dataset(
+        args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction, seed=args.seed
+    )
     args = resolve_benchmark_defaults(args, data.benchmark)
     algo = Path(__file__).stem
-    variant = ((f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
-               + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else ""))
+    variant = (
+        (f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
+        + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else "")
+    )
     run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # no two settings share one
     checkpoint_path = run_dir / "checkpoint.pt"
     if (run_dir / "summary.json").exists() and args.resume:
@@ -411,8 +423,9 @@ def main(args: Args):
     rewards = to_device(args.reward_scale * data.rewards + args.reward_bias)  # sparse: nonzero on last steps only
     dones = to_device(bootstrap_stops(data))
 
-    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers,
-                          args.capture_video)
+    envs = data.make_envs(
+        min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers, args.capture_video
+    )
     act_space = envs.action_space
     agent = CQL(args, data.obs_dim, data.act_dim, obs_mean, obs_std, act_space.low, act_space.high, device)
     generator = torch.Generator(device=device).manual_seed(args.seed)
@@ -429,14 +442,22 @@ def main(args: Args):
         start_epoch, evals, clock, wandb_id = ckpt["epoch"], ckpt["evals"], ckpt["clock"], ckpt["wandb_id"]
         print(f"resuming {run_dir} after epoch {start_epoch}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    config = {**asdict(args), "algo": algo, "params": params, "actor_params": actor_params,
-              "num_trajectories": data.num_trajectories, "num_transitions": len(data.observations),
-              "eval_workers": len(envs.workers)}
+    config = {
+        **asdict(args),
+        "algo": algo,
+        "params": params,
+        "actor_params": actor_params,
+        "num_trajectories": data.num_trajectories,
+        "num_transitions": len(data.observations),
+        "eval_workers": len(envs.workers),
+    }
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir)
+        wandb.init(
+            project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir
+        )
         wandb_id = wandb.run.id  # kept in the checkpoint so a resumed run logs to the same wandb run
 
     started, wall_before = time.perf_counter(), clock["wall_s"]
@@ -447,10 +468,18 @@ def main(args: Args):
     def log_eval(epoch, num_episodes):
         t0 = time.perf_counter()
         returns, scores = evaluate(agent.actor, envs, data, num_episodes, seed=10_000 * args.seed, device=device)
-        video = envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
+        video = (
+            envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
+        )
         clock["eval_s"] += time.perf_counter() - t0
-        row = {"epoch": epoch, "step": epoch * args.steps_per_epoch, "wall_s": round(wall_s(), 3),
-               "return_mean": returns.mean(), "return_std": returns.std(), "score": scores.mean()}
+        row = {
+            "epoch": epoch,
+            "step": epoch * args.steps_per_epoch,
+            "wall_s": round(wall_s(), 3),
+            "return_mean": returns.mean(),
+            "return_std": returns.std(),
+            "score": scores.mean(),
+        }
         evals.append(row)
         if args.track:
             if video:
@@ -465,7 +494,9 @@ def main(args: Args):
             writer.writerows(evals)
 
     # Training loop
-    bar = tqdm(total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}")
+    bar = tqdm(
+        total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}"
+    )
     for epoch in range(start_epoch + 1, args.epochs + 1):
         epoch_start = time.perf_counter()
         stats = torch.empty(args.steps_per_epoch, len(STATS), device=device)
@@ -477,35 +508,62 @@ def main(args: Args):
         if len(bad):  # checked once per epoch so the GPU is not synchronized every step
             bad_step = (epoch - 1) * args.steps_per_epoch + int(bad[0]) + 1
             name, value = next((n, v) for n, v in zip(STATS, stats[bad[0, 0]].tolist()) if not math.isfinite(v))
-            kept = f"the last good checkpoint is {checkpoint_path}" if checkpoint_path.exists() else "no checkpoint was written yet"
+            kept = (
+                f"the last good checkpoint is {checkpoint_path}"
+                if checkpoint_path.exists()
+                else "no checkpoint was written yet"
+            )
             sys.exit(f"error: the loss became {value} ({name}) at gradient step {bad_step}; {kept}")
         clock["train_s"] += time.perf_counter() - epoch_start
         means = dict(zip(STATS, stats.mean(0).tolist()))
         bar.update(args.steps_per_epoch)
-        bar.set_postfix(qf_loss=f"{means['qf1_loss']:.3g}", cql_diff=f"{means['cql_diff1']:.3g}", alpha=f"{means['alpha']:.3g}")
+        bar.set_postfix(
+            qf_loss=f"{means['qf1_loss']:.3g}", cql_diff=f"{means['cql_diff1']:.3g}", alpha=f"{means['alpha']:.3g}"
+        )
         if args.track:
-            wandb.log({**{f"losses/{k}": v for k, v in means.items()},
-                       "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"]}, step=epoch * args.steps_per_epoch)
+            wandb.log(
+                {
+                    **{f"losses/{k}": v for k, v in means.items()},
+                    "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"],
+                },
+                step=epoch * args.steps_per_epoch,
+            )
 
         if epoch % args.eval_every == 0 or epoch == args.epochs:
             row = log_eval(epoch, args.final_eval_episodes if epoch == args.epochs else args.eval_episodes)
-            bar.write(f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}")
+            bar.write(
+                f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}"
+            )
             save_atomic(run_dir / "evals.csv", write_evals)
         # every epoch, not only at evaluations: a run stopped by its cluster loses at most one epoch
         clock["wall_s"] = wall_s()
-        ckpt = {"agent": agent.state_dict(), "generator": generator.get_state(), "epoch": epoch,
-                "evals": evals, "clock": clock, "wandb_id": wandb_id}
+        ckpt = {
+            "agent": agent.state_dict(),
+            "generator": generator.get_state(),
+            "epoch": epoch,
+            "evals": evals,
+            "clock": clock,
+            "wandb_id": wandb_id,
+        }
         save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
     bar.close()
     envs.close()
 
     summary = {
-        "algo": algo, "dataset": data.name, "seed": args.seed, "score": data.score_name,
-        "best_score": max(r["score"] for r in evals), "final_score": evals[-1]["score"],
-        "final_return_mean": evals[-1]["return_mean"], "params": params, "actor_params": actor_params,
-        "train_seconds": clock["train_s"], "eval_seconds": clock["eval_s"],
+        "algo": algo,
+        "dataset": data.name,
+        "seed": args.seed,
+        "score": data.score_name,
+        "best_score": max(r["score"] for r in evals),
+        "final_score": evals[-1]["score"],
+        "final_return_mean": evals[-1]["return_mean"],
+        "params": params,
+        "actor_params": actor_params,
+        "train_seconds": clock["train_s"],
+        "eval_seconds": clock["eval_s"],
         "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(clock["train_s"], 1e-9),
-        "num_trajectories": data.num_trajectories, "num_transitions": len(data.observations),
+        "num_trajectories": data.num_trajectories,
+        "num_transitions": len(data.observations),
     }
     save_atomic(run_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     if args.track:

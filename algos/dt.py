@@ -155,10 +155,14 @@ class CausalSelfAttention(nn.Module):
 
     def forward(self, x, last_only=False):  # (B, L, C) -> (B, L, C), or (B, 1, C) for the last token only
         B, L, C = x.shape
-        q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)  # (B, H, L, C/H)
+        q, k, v = (
+            self.qkv(x).view(B, L, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
+        )  # (B, H, L, C/H)
         if last_only:  # the last token may attend to every token: no mask
             q = q[:, :, -1:]
-        y = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0, is_causal=not last_only)
+        y = F.scaled_dot_product_attention(
+            q, k, v, dropout_p=self.dropout if self.training else 0.0, is_causal=not last_only
+        )
         return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, q.shape[2], C)))
 
 
@@ -191,8 +195,22 @@ class DecisionTransformer(nn.Module):
     as it, since their rows of the embedding never get a gradient and keep their random init.
     """
 
-    def __init__(self, obs_dim, act_dim, embed_dim, num_layers, num_heads, dropout, max_ep_len, last_timestep,
-                 obs_mean, obs_std, act_low, act_high, condition_on_return=True):
+    def __init__(
+        self,
+        obs_dim,
+        act_dim,
+        embed_dim,
+        num_layers,
+        num_heads,
+        dropout,
+        max_ep_len,
+        last_timestep,
+        obs_mean,
+        obs_std,
+        act_low,
+        act_high,
+        condition_on_return=True,
+    ):
         super().__init__()
         self.embed_timestep = nn.Embedding(max_ep_len, embed_dim)
         self.register_buffer("last_timestep", torch.tensor(min(last_timestep, max_ep_len - 1)))
@@ -281,11 +299,18 @@ def evaluate(model, envs, data, num_episodes, seed, target_return, rtg_scale, co
         t = 0  # the envs of a round start together: a live env's timestep is t
         while not done.all():
             rtg, states, actions, timesteps = (x.roll(-1, dims=1) for x in (rtg, states, actions, timesteps))
-            rtg[:, -1, 0], states[:, -1], actions[:, -1], timesteps[:, -1] = target, torch.as_tensor(obs, device=device), 0.0, t
+            rtg[:, -1, 0], states[:, -1], actions[:, -1], timesteps[:, -1] = (
+                target,
+                torch.as_tensor(obs, device=device),
+                0.0,
+                t,
+            )
             T = min(t + 1, K)  # steps played so far, up to K
             live = torch.as_tensor(np.flatnonzero(~done), device=device)  # finished envs are not computed
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
-                actions[live, -1] = model.act(rtg[live, -T:], states[live, -T:], actions[live, -T:], timesteps[live, -T:]).float()
+                actions[live, -1] = model.act(
+                    rtg[live, -T:], states[live, -T:], actions[live, -T:], timesteps[live, -T:]
+                ).float()
             obs, reward, done = envs.step(actions[:, -1].cpu().numpy())
             if subtract_rewards:
                 target -= torch.as_tensor(reward, dtype=torch.float32, device=device) / rtg_scale
@@ -330,15 +355,18 @@ def main(args: Args):
         raise common.DatasetError(f"--context-len must be at least 1, got {args.context_len}")
 
     # Data: sparse-reward trajectories (common.py) -> tensors on the device
-    data = common.load_dataset(args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction,
-                               seed=args.seed)
+    data = common.load_dataset(
+        args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction, seed=args.seed
+    )
     algo = Path(__file__).stem
     d4rl = data.benchmark != "robomimic"  # D4RL, or a Minari dataset of the same locomotion tasks
     default_k = 20 if d4rl else 1
     K = args.context_len if args.context_len is not None else default_k
-    variant = ((f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
-               + (f"__k{K}-noreturn" if not args.condition_on_return else f"__k{K}" if K != default_k else "")
-               + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else ""))
+    variant = (
+        (f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
+        + (f"__k{K}-noreturn" if not args.condition_on_return else f"__k{K}" if K != default_k else "")
+        + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else "")
+    )
     run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # no two settings share one
     checkpoint_path = run_dir / "checkpoint.pt"
     if (run_dir / "summary.json").exists() and args.resume:
@@ -362,16 +390,30 @@ def main(args: Args):
     print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
     rtg, observations, actions, timesteps, traj_end = trajectory_tensors(data, rtg_scale, device)
 
-    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers,
-                          args.capture_video)
+    envs = data.make_envs(
+        min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers, args.capture_video
+    )
     act_space = envs.action_space
     model = DecisionTransformer(
-        data.obs_dim, data.act_dim, args.embed_dim, args.num_layers, args.num_heads, args.dropout, args.max_ep_len,
-        int(data.traj_lengths.max()) - 1, obs_mean, obs_std, act_space.low, act_space.high, args.condition_on_return,
+        data.obs_dim,
+        data.act_dim,
+        args.embed_dim,
+        args.num_layers,
+        args.num_heads,
+        args.dropout,
+        args.max_ep_len,
+        int(data.traj_lengths.max()) - 1,
+        obs_mean,
+        obs_std,
+        act_space.low,
+        act_space.high,
+        args.condition_on_return,
     ).to(device)
     # fused: the whole update in one kernel (the default runs several per parameter tensor)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay, fused=True)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / max(args.warmup_steps, 1), 1.0))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: min((step + 1) / max(args.warmup_steps, 1), 1.0)
+    )
     generator = torch.Generator(device=device).manual_seed(args.seed)
     params = sum(p.numel() for p in model.parameters())
     autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")  # noqa: E731
@@ -391,15 +433,26 @@ def main(args: Args):
         start_epoch, evals, clock, wandb_id = ckpt["epoch"], ckpt["evals"], ckpt["clock"], ckpt["wandb_id"]
         print(f"resuming {run_dir} after epoch {start_epoch}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
-              "num_transitions": len(data.observations), "benchmark": data.benchmark, "context_len": K,
-              "rtg_scale": rtg_scale, "target_return": targets, "last_timestep": int(model.last_timestep),
-              "eval_workers": len(envs.workers)}
+    config = {
+        **asdict(args),
+        "algo": algo,
+        "params": params,
+        "num_trajectories": data.num_trajectories,
+        "num_transitions": len(data.observations),
+        "benchmark": data.benchmark,
+        "context_len": K,
+        "rtg_scale": rtg_scale,
+        "target_return": targets,
+        "last_timestep": int(model.last_timestep),
+        "eval_workers": len(envs.workers),
+    }
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir)
+        wandb.init(
+            project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir
+        )
         wandb_id = wandb.run.id  # kept in the checkpoint so a resumed run logs to the same wandb run
 
     started, wall_before = time.perf_counter(), clock["wall_s"]
@@ -407,17 +460,29 @@ def main(args: Args):
     def wall_s():  # seconds of training and evaluation, summed over resumed sessions
         return wall_before + time.perf_counter() - started
 
-    per_target = [f"{key}@{target:g}" for target in targets for key in ("return_mean", "score")] if len(targets) > 1 else []
+    per_target = (
+        [f"{key}@{target:g}" for target in targets for key in ("return_mean", "score")] if len(targets) > 1 else []
+    )
 
     def log_eval(epoch, num_episodes):
         t0 = time.perf_counter()
-        results = [evaluate(model, envs, data, num_episodes, 10_000 * args.seed, target, rtg_scale, K, device, args.precision)
-                   for target in targets]
-        video = envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
+        results = [
+            evaluate(model, envs, data, num_episodes, 10_000 * args.seed, target, rtg_scale, K, device, args.precision)
+            for target in targets
+        ]
+        video = (
+            envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
+        )
         clock["eval_s"] += time.perf_counter() - t0
         (returns, scores) = results[0]
-        row = {"epoch": epoch, "step": epoch * args.steps_per_epoch, "wall_s": round(wall_s(), 3),
-               "return_mean": returns.mean(), "return_std": returns.std(), "score": scores.mean()}
+        row = {
+            "epoch": epoch,
+            "step": epoch * args.steps_per_epoch,
+            "wall_s": round(wall_s(), 3),
+            "return_mean": returns.mean(),
+            "return_std": returns.std(),
+            "score": scores.mean(),
+        }
         if per_target:
             for target, (returns, scores) in zip(targets, results):
                 row[f"return_mean@{target:g}"], row[f"score@{target:g}"] = returns.mean(), scores.mean()
@@ -425,18 +490,28 @@ def main(args: Args):
         if args.track:
             if video:
                 wandb.log({"media/video": wandb.Video(str(video), format="mp4")}, step=row["step"])
-            wandb.log({"charts/score": row["score"], "charts/return_mean": row["return_mean"],
-                       **{f"charts/{key}": row[key] for key in per_target}}, step=row["step"])
+            wandb.log(
+                {
+                    "charts/score": row["score"],
+                    "charts/return_mean": row["return_mean"],
+                    **{f"charts/{key}": row[key] for key in per_target},
+                },
+                step=row["step"],
+            )
         return row
 
     def write_evals(path):
         with open(path, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=["epoch", "step", "wall_s", "return_mean", "return_std", "score", *per_target])
+            writer = csv.DictWriter(
+                f, fieldnames=["epoch", "step", "wall_s", "return_mean", "return_std", "score", *per_target]
+            )
             writer.writeheader()
             writer.writerows(evals)
 
     # Training loop
-    bar = tqdm(total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}")
+    bar = tqdm(
+        total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}"
+    )
     for epoch in range(start_epoch + 1, args.epochs + 1):
         epoch_start = time.perf_counter()
         losses = torch.empty(args.steps_per_epoch, device=device)
@@ -454,37 +529,66 @@ def main(args: Args):
         bad = torch.nonzero(~torch.isfinite(losses))
         if len(bad):  # checked once per epoch so the GPU is not synchronized every step
             bad_step = (epoch - 1) * args.steps_per_epoch + int(bad[0]) + 1
-            kept = f"the last good checkpoint is {checkpoint_path}" if checkpoint_path.exists() else "no checkpoint was written yet"
+            kept = (
+                f"the last good checkpoint is {checkpoint_path}"
+                if checkpoint_path.exists()
+                else "no checkpoint was written yet"
+            )
             sys.exit(f"error: the loss became {losses[bad[0]].item()} at gradient step {bad_step}; {kept}")
         clock["train_s"] += time.perf_counter() - epoch_start
         bar.update(args.steps_per_epoch)
         bar.set_postfix(loss=f"{losses.mean().item():.4f}")
         if args.track:
-            wandb.log({"losses/action_loss": losses.mean().item(), "charts/learning_rate": scheduler.get_last_lr()[0],
-                       "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"]}, step=epoch * args.steps_per_epoch)
+            wandb.log(
+                {
+                    "losses/action_loss": losses.mean().item(),
+                    "charts/learning_rate": scheduler.get_last_lr()[0],
+                    "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"],
+                },
+                step=epoch * args.steps_per_epoch,
+            )
 
         if epoch % args.eval_every == 0 or epoch == args.epochs:
             row = log_eval(epoch, args.final_eval_episodes if epoch == args.epochs else args.eval_episodes)
-            bar.write(f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}")
+            bar.write(
+                f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}"
+            )
             save_atomic(run_dir / "evals.csv", write_evals)
         # every epoch, not only at evaluations: a run stopped by its cluster loses at most one epoch
         clock["wall_s"] = wall_s()
-        ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
-                "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
-                "epoch": epoch, "evals": evals, "clock": clock, "wandb_id": wandb_id}
+        ckpt = {
+            "model": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "generator": generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+            "epoch": epoch,
+            "evals": evals,
+            "clock": clock,
+            "wandb_id": wandb_id,
+        }
         save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
     bar.close()
     envs.close()
 
     summary = {
-        "algo": algo, "dataset": data.name, "seed": args.seed, "score": data.score_name,
-        "best_score": max(r["score"] for r in evals), "final_score": evals[-1]["score"],
-        "final_return_mean": evals[-1]["return_mean"], "params": params,
-        "train_seconds": clock["train_s"], "eval_seconds": clock["eval_s"],
+        "algo": algo,
+        "dataset": data.name,
+        "seed": args.seed,
+        "score": data.score_name,
+        "best_score": max(r["score"] for r in evals),
+        "final_score": evals[-1]["score"],
+        "final_return_mean": evals[-1]["return_mean"],
+        "params": params,
+        "train_seconds": clock["train_s"],
+        "eval_seconds": clock["eval_s"],
         "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(clock["train_s"], 1e-9),
-        "num_trajectories": data.num_trajectories, "num_transitions": len(data.observations),
-        "precision": args.precision, "context_len": K, "target_return": targets,
+        "num_trajectories": data.num_trajectories,
+        "num_transitions": len(data.observations),
+        "precision": args.precision,
+        "context_len": K,
+        "target_return": targets,
         **{f"final_{key}": evals[-1][key] for key in per_target},
     }
     save_atomic(run_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))

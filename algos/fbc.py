@@ -91,8 +91,10 @@ def keep_best_trajectories(data, top_percent):
     is at least the k-th largest, k = ceil(top_percent% of the trajectories) >= 1 (D4RL; ties kept)."""
     if data.benchmark == "robomimic":
         if top_percent != Args.top_percent:  # robomimic's filter is success, not a percentile of returns
-            raise common.DatasetError(f"--top-percent is for D4RL data; on {data.name} the successful trajectories "
-                                      "are kept: leave --top-percent out")
+            raise common.DatasetError(
+                f"--top-percent is for D4RL data; on {data.name} the successful trajectories "
+                "are kept: leave --top-percent out"
+            )
         if not (data.traj_returns > 0).any():
             raise common.DatasetError(f"{data.name} has no successful trajectory to keep")
         return data.traj_returns > 0
@@ -184,12 +186,15 @@ def main(args: Args):
     device = torch.device(args.device)
 
     # Data: sparse-reward trajectories (common.py) -> tensors on the device
-    data = common.load_dataset(args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction,
-                               seed=args.seed)
+    data = common.load_dataset(
+        args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction, seed=args.seed
+    )
     algo = Path(__file__).stem
-    variant = ((f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
-               + (f"__top{args.top_percent:g}" if args.top_percent != Args.top_percent else "")
-               + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else ""))
+    variant = (
+        (f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
+        + (f"__top{args.top_percent:g}" if args.top_percent != Args.top_percent else "")
+        + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else "")
+    )
     run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # no two settings share one
     checkpoint_path = run_dir / "checkpoint.pt"
     if (run_dir / "summary.json").exists() and args.resume:
@@ -205,8 +210,9 @@ def main(args: Args):
     observations = torch.as_tensor(data.observations, device=device)
     actions = torch.as_tensor(data.actions, device=device)
 
-    envs = data.make_envs(min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers,
-                          args.capture_video)
+    envs = data.make_envs(
+        min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers, args.capture_video
+    )
     act_space = envs.action_space
     actor = Actor(
         data.obs_dim, data.act_dim, args.hidden_dim, args.num_layers, obs_mean, obs_std, act_space.low, act_space.high
@@ -229,13 +235,21 @@ def main(args: Args):
         start_epoch, evals, clock, wandb_id = ckpt["epoch"], ckpt["evals"], ckpt["clock"], ckpt["wandb_id"]
         print(f"resuming {run_dir} after epoch {start_epoch}")
     run_dir.mkdir(parents=True, exist_ok=True)
-    config = {**asdict(args), "algo": algo, "params": params, "num_trajectories": data.num_trajectories,
-              "num_transitions": len(data.observations), "eval_workers": len(envs.workers)}
+    config = {
+        **asdict(args),
+        "algo": algo,
+        "params": params,
+        "num_trajectories": data.num_trajectories,
+        "num_transitions": len(data.observations),
+        "eval_workers": len(envs.workers),
+    }
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir)
+        wandb.init(
+            project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir
+        )
         wandb_id = wandb.run.id  # kept in the checkpoint so a resumed run logs to the same wandb run
 
     started, wall_before = time.perf_counter(), clock["wall_s"]
@@ -246,10 +260,18 @@ def main(args: Args):
     def log_eval(epoch, num_episodes):
         t0 = time.perf_counter()
         returns, scores = evaluate(actor, envs, data, num_episodes, seed=10_000 * args.seed, device=device)
-        video = envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
+        video = (
+            envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
+        )
         clock["eval_s"] += time.perf_counter() - t0
-        row = {"epoch": epoch, "step": epoch * args.steps_per_epoch, "wall_s": round(wall_s(), 3),
-               "return_mean": returns.mean(), "return_std": returns.std(), "score": scores.mean()}
+        row = {
+            "epoch": epoch,
+            "step": epoch * args.steps_per_epoch,
+            "wall_s": round(wall_s(), 3),
+            "return_mean": returns.mean(),
+            "return_std": returns.std(),
+            "score": scores.mean(),
+        }
         evals.append(row)
         if args.track:
             if video:
@@ -264,12 +286,16 @@ def main(args: Args):
             writer.writerows(evals)
 
     # Training loop
-    bar = tqdm(total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}")
+    bar = tqdm(
+        total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}"
+    )
     for epoch in range(start_epoch + 1, args.epochs + 1):
         epoch_start = time.perf_counter()
         losses = torch.empty(args.steps_per_epoch, device=device)
         # the epoch's batch indices in one draw: one random-number call per epoch, not per step
-        batch_idx = torch.randint(len(observations), (args.steps_per_epoch, args.batch_size), device=device, generator=generator)
+        batch_idx = torch.randint(
+            len(observations), (args.steps_per_epoch, args.batch_size), device=device, generator=generator
+        )
         for step in range(args.steps_per_epoch):
             idx = batch_idx[step]
             loss = F.mse_loss(actor(observations[idx]), actions[idx])
@@ -282,34 +308,61 @@ def main(args: Args):
         bad = torch.nonzero(~torch.isfinite(losses))
         if len(bad):  # checked once per epoch so the GPU is not synchronized every step
             bad_step = (epoch - 1) * args.steps_per_epoch + int(bad[0]) + 1
-            kept = f"the last good checkpoint is {checkpoint_path}" if checkpoint_path.exists() else "no checkpoint was written yet"
+            kept = (
+                f"the last good checkpoint is {checkpoint_path}"
+                if checkpoint_path.exists()
+                else "no checkpoint was written yet"
+            )
             sys.exit(f"error: the loss became {losses[bad[0]].item()} at gradient step {bad_step}; {kept}")
         clock["train_s"] += time.perf_counter() - epoch_start
         bar.update(args.steps_per_epoch)
         bar.set_postfix(loss=f"{losses.mean().item():.4f}")
         if args.track:
-            wandb.log({"losses/bc_loss": losses.mean().item(), "charts/learning_rate": scheduler.get_last_lr()[0],
-                       "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"]}, step=epoch * args.steps_per_epoch)
+            wandb.log(
+                {
+                    "losses/bc_loss": losses.mean().item(),
+                    "charts/learning_rate": scheduler.get_last_lr()[0],
+                    "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"],
+                },
+                step=epoch * args.steps_per_epoch,
+            )
 
         if epoch % args.eval_every == 0 or epoch == args.epochs:
             row = log_eval(epoch, args.final_eval_episodes if epoch == args.epochs else args.eval_episodes)
-            bar.write(f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}")
+            bar.write(
+                f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}"
+            )
             save_atomic(run_dir / "evals.csv", write_evals)
         # every epoch, not only at evaluations: a run stopped by its cluster loses at most one epoch
         clock["wall_s"] = wall_s()
-        ckpt = {"actor": actor.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                "generator": generator.get_state(), "epoch": epoch, "evals": evals, "clock": clock, "wandb_id": wandb_id}
+        ckpt = {
+            "actor": actor.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "generator": generator.get_state(),
+            "epoch": epoch,
+            "evals": evals,
+            "clock": clock,
+            "wandb_id": wandb_id,
+        }
         save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
     bar.close()
     envs.close()
 
     summary = {
-        "algo": algo, "dataset": data.name, "seed": args.seed, "score": data.score_name,
-        "best_score": max(r["score"] for r in evals), "final_score": evals[-1]["score"],
-        "final_return_mean": evals[-1]["return_mean"], "params": params,
-        "train_seconds": clock["train_s"], "eval_seconds": clock["eval_s"],
+        "algo": algo,
+        "dataset": data.name,
+        "seed": args.seed,
+        "score": data.score_name,
+        "best_score": max(r["score"] for r in evals),
+        "final_score": evals[-1]["score"],
+        "final_return_mean": evals[-1]["return_mean"],
+        "params": params,
+        "train_seconds": clock["train_s"],
+        "eval_seconds": clock["eval_s"],
         "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(clock["train_s"], 1e-9),
-        "num_trajectories": data.num_trajectories, "num_transitions": len(data.observations),
+        "num_trajectories": data.num_trajectories,
+        "num_transitions": len(data.observations),
     }
     save_atomic(run_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
     if args.track:

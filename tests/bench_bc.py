@@ -44,8 +44,15 @@ def bare_loop_steps_per_s(actor, obs, act, batch_size, steps):
 
 def main(path, rounds=20, steps=300):
     data = common.load_dataset(path)
-    args = bc.Args(dataset=path, device="cpu", epochs=1, steps_per_epoch=steps, eval_every=10**9,
-                   final_eval_episodes=1, eval_envs=1)
+    args = bc.Args(
+        dataset=path,
+        device="cpu",
+        epochs=1,
+        steps_per_epoch=steps,
+        eval_every=10**9,
+        final_eval_episodes=1,
+        eval_envs=1,
+    )
     obs, act = torch.as_tensor(data.observations), torch.as_tensor(data.actions)
     space = data.make_env().action_space
     ratios, script, bare = [], [], []
@@ -54,12 +61,22 @@ def main(path, rounds=20, steps=300):
         for repeat in range(rounds):
             args.run_dir = f"{tmp}/run{repeat}"
             script.append(bc.main(args)["grad_steps_per_s"])
-            actor = bc.Actor(data.obs_dim, data.act_dim, args.hidden_dim, args.num_layers,
-                             data.observations.mean(0), data.observations.std(0) + 1e-3, space.low, space.high)
+            actor = bc.Actor(
+                data.obs_dim,
+                data.act_dim,
+                args.hidden_dim,
+                args.num_layers,
+                data.observations.mean(0),
+                data.observations.std(0) + 1e-3,
+                space.low,
+                space.high,
+            )
             bare.append(bare_loop_steps_per_s(actor, obs, act, args.batch_size, steps))
             ratios.append(script[-1] / bare[-1])
-    print(f"\ntraining: bc.py {np.median(script):.0f} grad steps/s, bare loop {np.median(bare):.0f} grad steps/s; "
-          f"ratio per round: median {np.median(ratios):.3f}, range {min(ratios):.3f}-{max(ratios):.3f} (target >= 0.9)")
+    print(
+        f"\ntraining: bc.py {np.median(script):.0f} grad steps/s, bare loop {np.median(bare):.0f} grad steps/s; "
+        f"ratio per round: median {np.median(ratios):.3f}, range {min(ratios):.3f}-{max(ratios):.3f} (target >= 0.9)"
+    )
 
     envs = data.make_envs(50, workers=0)  # the in-process stepping this compares with
     actor.eval()
@@ -93,12 +110,16 @@ def main(path, rounds=20, steps=300):
             if done_steps == steps:
                 break
     sim_s = time.perf_counter() - start
-    print(f"evaluation: 50 episodes, {steps} env steps, {eval_s:.2f} s; random-action simulation of "
-          f"{steps} steps {sim_s:.2f} s; ratio {eval_s / sim_s:.3f} (target <= 1.3); mean return {returns.mean():.1f}")
+    print(
+        f"evaluation: 50 episodes, {steps} env steps, {eval_s:.2f} s; random-action simulation of "
+        f"{steps} steps {sim_s:.2f} s; ratio {eval_s / sim_s:.3f} (target <= 1.3); mean return {returns.mean():.1f}"
+    )
     envs.close()
 
     folder = Path(path).parent
-    training_drift(bc, [path] + [str(folder / f) for f in ("lift_mg_like.hdf5", "can_mg_like.hdf5") if (folder / f).exists()])
+    training_drift(
+        bc, [path] + [str(folder / f) for f in ("lift_mg_like.hdf5", "can_mg_like.hdf5") if (folder / f).exists()]
+    )
 
 
 if __name__ == "__main__":

@@ -75,12 +75,21 @@ def main():
         for benchmark, (obs_dim, act_dim) in SHAPES.items():
             steps = opts.steps * (40 if device == "cuda" else 1)
             rate = steps_per_s(benchmark.split()[0], obs_dim, act_dim, opts.batch_size, steps, device)
-            print(f"{name:>28} | {benchmark:<17} | {rate:8.3f} grad steps/s | paper run {full_run / rate / 3600:8.1f} h")
+            print(
+                f"{name:>28} | {benchmark:<17} | {rate:8.3f} grad steps/s | paper run {full_run / rate / 3600:8.1f} h"
+            )
     if not opts.skip_drift:
         folder = Path(opts.dataset).parent
-        paths = [opts.dataset] + [str(folder / f) for f in ("lift_mg_like.hdf5", "can_mg_like.hdf5") if (folder / f).exists()]
-        robomimic_net = dict(actor_hidden_dims=(300, 400), critic_hidden_dims=(300, 400), qf_lr=1e-3, cql_lagrange=True,
-                             cql_target_action_gap=5.0)
+        paths = [opts.dataset] + [
+            str(folder / f) for f in ("lift_mg_like.hdf5", "can_mg_like.hdf5") if (folder / f).exists()
+        ]
+        robomimic_net = dict(
+            actor_hidden_dims=(300, 400),
+            critic_hidden_dims=(300, 400),
+            qf_lr=1e-3,
+            cql_lagrange=True,
+            cql_target_action_gap=5.0,
+        )
         training_drift(cql, paths, steps=opts.drift_steps, batch_size=opts.drift_batch_size, **robomimic_net)
 
 

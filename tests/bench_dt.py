@@ -58,15 +58,33 @@ class MHABlock(nn.Module):
 
 def build(data, kind, device, config=None):
     """The paper's DT (or the model of a run's config.json), untrained."""
-    c = {"embed_dim": 128, "num_layers": 3, "num_heads": 1, "dropout": 0.1, "max_ep_len": 1000, "last_timestep": 999,
-         **(config or {})}
+    c = {
+        "embed_dim": 128,
+        "num_layers": 3,
+        "num_heads": 1,
+        "dropout": 0.1,
+        "max_ep_len": 1000,
+        "last_timestep": 999,
+        **(config or {}),
+    }
     model = dt.DecisionTransformer(
-        data.obs_dim, data.act_dim, c["embed_dim"], c["num_layers"], c["num_heads"], c["dropout"], c["max_ep_len"], c["last_timestep"],
-        data.observations.mean(0), data.observations.std(0) + 1e-3,
-        -np.ones(data.act_dim, dtype=np.float32), np.ones(data.act_dim, dtype=np.float32),
+        data.obs_dim,
+        data.act_dim,
+        c["embed_dim"],
+        c["num_layers"],
+        c["num_heads"],
+        c["dropout"],
+        c["max_ep_len"],
+        c["last_timestep"],
+        data.observations.mean(0),
+        data.observations.std(0) + 1e-3,
+        -np.ones(data.act_dim, dtype=np.float32),
+        np.ones(data.act_dim, dtype=np.float32),
     )
     if kind == "mha":
-        model.blocks = nn.ModuleList([MHABlock(c["embed_dim"], c["num_heads"], c["dropout"]) for _ in range(c["num_layers"])])
+        model.blocks = nn.ModuleList(
+            [MHABlock(c["embed_dim"], c["num_heads"], c["dropout"]) for _ in range(c["num_layers"])]
+        )
     return model.to(device)
 
 
@@ -98,7 +116,10 @@ def steps_per_s(model, tensors, K, batch_size, precision, steps, device):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--dataset", default=str(Path(__file__).resolve().parents[2] / "shared" / "datasets" / "hopper_medium_replay.hdf5"))
+    parser.add_argument(
+        "--dataset",
+        default=str(Path(__file__).resolve().parents[2] / "shared" / "datasets" / "hopper_medium_replay.hdf5"),
+    )
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--batch-size", type=int, default=512)
     parser.add_argument("--context-len", type=int, default=20)
@@ -126,16 +147,21 @@ def main():
         eval_speed(data, K, args, config, device)
     if not args.skip_drift:
         folder = Path(args.dataset).parent
-        paths = [args.dataset] + [str(folder / f) for f in ("lift_mg_like.hdf5", "can_mg_like.hdf5") if (folder / f).exists()]
-        training_drift(dt, paths, steps=args.drift_steps, context_len=1, batch_size=args.drift_batch_size,
-                       device=args.device)
+        paths = [args.dataset] + [
+            str(folder / f) for f in ("lift_mg_like.hdf5", "can_mg_like.hdf5") if (folder / f).exists()
+        ]
+        training_drift(
+            dt, paths, steps=args.drift_steps, context_len=1, batch_size=args.drift_batch_size, device=args.device
+        )
 
 
 def train_speed(data, tensors, K, args, device):
     variants = [(k, p) for k in ("ours", "mha") for p in ("fp32", "bf16")]
     models = {v: build(data, v[0], device) for v in variants}
-    print(f"params: ours {sum(p.numel() for p in models[variants[0]].parameters())}, "
-          f"mha {sum(p.numel() for p in models[variants[2]].parameters())}")
+    print(
+        f"params: ours {sum(p.numel() for p in models[variants[0]].parameters())}, "
+        f"mha {sum(p.numel() for p in models[variants[2]].parameters())}"
+    )
     timings = {v: [] for v in variants}
     for _ in range(args.rounds):
         for v in variants:
@@ -145,9 +171,11 @@ def train_speed(data, tensors, K, args, device):
         print(f"grad steps per {clock} second (median of {args.rounds} rounds):")
         for v in variants:
             print(f"  {v[0]:4s} {v[1]}: {median[v]:7.3f}  (rounds: {', '.join(f'{t[i]:.3f}' for t in timings[v])})")
-        print(f"  ours fp32 / mha fp32: {median['ours', 'fp32'] / median['mha', 'fp32']:.2f}x   "
-              f"ours bf16 / ours fp32: {median['ours', 'bf16'] / median['ours', 'fp32']:.2f}x   "
-              f"mha bf16 / mha fp32: {median['mha', 'bf16'] / median['mha', 'fp32']:.2f}x")
+        print(
+            f"  ours fp32 / mha fp32: {median['ours', 'fp32'] / median['mha', 'fp32']:.2f}x   "
+            f"ours bf16 / ours fp32: {median['ours', 'bf16'] / median['ours', 'fp32']:.2f}x   "
+            f"mha bf16 / mha fp32: {median['mha', 'bf16'] / median['mha', 'fp32']:.2f}x"
+        )
 
 
 def eval_speed(data, K, args, config, device):
@@ -159,7 +187,11 @@ def eval_speed(data, K, args, config, device):
         K, target, scale = config["context_len"], config["target_return"][0], config["rtg_scale"]
         print(f"evaluation of the trained model of {args.run_dir} (after epoch {checkpoint['epoch']}), K {K}")
     else:
-        target = dt.D4RL_TARGET_RETURNS[data.env_id.split("-")[0]] if data.benchmark == "d4rl" else dt.ROBOMIMIC_TARGET_RETURN
+        target = (
+            dt.D4RL_TARGET_RETURNS[data.env_id.split("-")[0]]
+            if data.benchmark == "d4rl"
+            else dt.ROBOMIMIC_TARGET_RETURN
+        )
         scale = 1000.0 if data.benchmark == "d4rl" else 1.0
         print("evaluation of an untrained model (pass --run-dir for a trained one)")
     for precision in ("fp32", "bf16"):
@@ -170,8 +202,10 @@ def eval_speed(data, K, args, config, device):
             returns, _ = dt.evaluate(model, envs, data, args.episodes, 0, target, scale, K, device, precision)
             wall[num_envs] = time.perf_counter() - t0
             envs.close()
-            print(f"  {precision}: {args.episodes} episodes with {num_envs:2d} env(s) at a time: {wall[num_envs]:7.2f} s "
-                  f"(mean return {returns.mean():.1f})")
+            print(
+                f"  {precision}: {args.episodes} episodes with {num_envs:2d} env(s) at a time: {wall[num_envs]:7.2f} s "
+                f"(mean return {returns.mean():.1f})"
+            )
         print(f"  {precision}: batched / one at a time: {wall[1] / wall[args.episodes]:.1f}x faster")
 
 

@@ -33,14 +33,30 @@ DEFAULT = [str(SHARED / f) for f in ("hopper_medium_replay.hdf5", "lift_mg_like.
 def trained_actor(path, steps):
     """An FBC actor after `steps` gradient steps of fbc.py itself (no evaluation during training)."""
     with tempfile.TemporaryDirectory() as tmp:
-        args = fbc.Args(dataset=path, device="cpu", epochs=1, steps_per_epoch=steps, final_eval_episodes=1,
-                        eval_envs=1, eval_workers=0, run_dir=f"{tmp}/run")
+        args = fbc.Args(
+            dataset=path,
+            device="cpu",
+            epochs=1,
+            steps_per_epoch=steps,
+            final_eval_episodes=1,
+            eval_envs=1,
+            eval_workers=0,
+            run_dir=f"{tmp}/run",
+        )
         fbc.main(args)
         state = torch.load(f"{tmp}/run/checkpoint.pt", weights_only=False)["actor"]
     data = common.load_dataset(path)
     space = data.make_env(check=False).action_space
-    actor = fbc.Actor(data.obs_dim, data.act_dim, args.hidden_dim, args.num_layers, np.zeros(data.obs_dim),
-                      np.ones(data.obs_dim), space.low, space.high)
+    actor = fbc.Actor(
+        data.obs_dim,
+        data.act_dim,
+        args.hidden_dim,
+        args.num_layers,
+        np.zeros(data.obs_dim),
+        np.ones(data.obs_dim),
+        space.low,
+        space.high,
+    )
     actor.load_state_dict(state)
     return data, actor
 
@@ -57,8 +73,10 @@ def main():
     for path in opts.datasets:
         data, actor = trained_actor(path, opts.train_steps)
         default = common.default_eval_workers(data.benchmark)
-        print(f"\n{data.name} ({data.benchmark}): {opts.episodes} episodes, {min(50, opts.episodes)} envs at once, "
-              f"default --eval-workers {default}")
+        print(
+            f"\n{data.name} ({data.benchmark}): {opts.episodes} episodes, {min(50, opts.episodes)} envs at once, "
+            f"default --eval-workers {default}"
+        )
         seconds, reference = {}, None
         for workers in sorted(opts.workers, reverse=True):  # workers first: their memory goes when they exit
             start = time.perf_counter()
@@ -70,19 +88,26 @@ def main():
             envs.close()
             reference = returns if reference is None else reference
             same = "same returns" if np.array_equal(returns, reference) else "RETURNS DIFFER"
-            print(f"  {workers} worker(s): envs made in {made:6.2f} s, evaluation {seconds[workers]:7.2f} s "
-                  f"(mean return {returns.mean():.1f}, {same})")
+            print(
+                f"  {workers} worker(s): envs made in {made:6.2f} s, evaluation {seconds[workers]:7.2f} s "
+                f"(mean return {returns.mean():.1f}, {same})"
+            )
         for workers in opts.workers:
-            ratios = [f"{seconds[base] / seconds[workers]:.2f} over {base} worker(s)" for base in (0, 1)
-                      if base in seconds and base != workers]
+            ratios = [
+                f"{seconds[base] / seconds[workers]:.2f} over {base} worker(s)"
+                for base in (0, 1)
+                if base in seconds and base != workers
+            ]
             if ratios:
                 print(f"  {workers} worker(s): speed-up {', '.join(ratios)}")
         if 0 in seconds and 2 in seconds:
             serial = min(max(2 * seconds[2] - seconds[0], 0.0), seconds[0])  # Amdahl: T2 = s + (T0 - s) / 2
             for cores in (8, 16):
                 projected = serial + (seconds[0] - serial) / cores
-                print(f"  projection for {cores} cores ({cores} workers): {projected:.1f} s, "
-                      f"{seconds[0] / projected:.1f}x faster than in-process")
+                print(
+                    f"  projection for {cores} cores ({cores} workers): {projected:.1f} s, "
+                    f"{seconds[0] / projected:.1f}x faster than in-process"
+                )
 
 
 if __name__ == "__main__":

@@ -77,8 +77,10 @@ def main() -> int:
             del ds
     best = min(times)
     verdict = "OK" if best <= args.target else "TOO SLOW"
-    print(f"load_dataset (load + parse + sparsify) of {args.transitions:,} transitions: "
-          f"best {best:.2f} s, first {times[0]:.2f} s; target <= {args.target:.1f} s: {verdict}")
+    print(
+        f"load_dataset (load + parse + sparsify) of {args.transitions:,} transitions: "
+        f"best {best:.2f} s, first {times[0]:.2f} s; target <= {args.target:.1f} s: {verdict}"
+    )
     return 0 if best <= args.target else 1
 
 

@@ -37,6 +37,7 @@ def shared_dataset(stem: str) -> Path:
         pytest.fail(f"{path} is missing, but the shared datasets are there: was it renamed?")
     pytest.skip(f"{path} is absent")
 
+
 # env_args of SHARED_DATASETS/lift_mg_like.hdf5 (robosuite 1.5.2, Panda, OSC_POSE composite
 # controller, 20 Hz), copied verbatim so the fixtures do not need the shared folder;
 # test_common checks that it still equals the shared file's.
@@ -74,9 +75,7 @@ def write_d4rl(path: Path, attrs: dict | None = None, **arrays) -> Path:
     return path
 
 
-def d4rl_arrays(
-    lengths, ends, obs_dim: int = 11, act_dim: int = 3, seed: int = 0, rewards=None
-) -> dict:
+def d4rl_arrays(lengths, ends, obs_dim: int = 11, act_dim: int = 3, seed: int = 0, rewards=None) -> dict:
     """D4RL-layout arrays for trajectories of `lengths`, each ending as `ends[i]`.
 
     `ends[i]` is "terminal", "timeout", "both" or None (a trailing piece with no end flag).
@@ -162,9 +161,21 @@ def write_robomimic(path: Path, demos, env_args: dict | str, total: int | None =
 # (joint stiffness of the PD "stand still" policy, action noise, step limit) per trajectory: a stiff
 # policy stands until its step limit (a timeout), a limp or noisy one falls (a terminal)
 _HOPPER_PLAN = [
-    (1.0, 0.05, 200), (0.0, 0.5, 300), (1.0, 0.2, 120), (0.0, 1.0, 300), (3.0, 0.1, 150),
-    (0.0, 0.0, 300), (1.0, 0.3, 80), (0.0, 0.2, 300), (0.5, 0.1, 250), (0.0, 0.8, 300),
-    (2.0, 0.05, 60), (0.0, 0.05, 300), (1.0, 0.1, 100), (0.0, 0.3, 300), (5.0, 0.2, 90),
+    (1.0, 0.05, 200),
+    (0.0, 0.5, 300),
+    (1.0, 0.2, 120),
+    (0.0, 1.0, 300),
+    (3.0, 0.1, 150),
+    (0.0, 0.0, 300),
+    (1.0, 0.3, 80),
+    (0.0, 0.2, 300),
+    (0.5, 0.1, 250),
+    (0.0, 0.8, 300),
+    (2.0, 0.05, 60),
+    (0.0, 0.05, 300),
+    (1.0, 0.1, 100),
+    (0.0, 0.3, 300),
+    (5.0, 0.2, 90),
     (0.0, 1.0, 300),
 ]
 
@@ -208,8 +219,9 @@ def make_hopper_file(path: Path, seed: int = 0, partial_steps: int = 40) -> Path
 LIFT_SUCCESS = {1: [7], 3: [5, 6, 7], 4: [14], 5: [9]}  # demo -> steps whose reward is 1 (0 after)
 
 
-def make_lift_file(path: Path, num_demos: int = 6, steps: int = 15, seed: int = 0, successes=None,
-                   shaped: bool = False) -> Path:
+def make_lift_file(
+    path: Path, num_demos: int = 6, steps: int = 15, seed: int = 0, successes=None, shaped: bool = False
+) -> Path:
     """A robomimic-layout file of robosuite Lift rollouts under random arm actions.
 
     The observations are robosuite's own (so make_robomimic_env's checks pass); success is
@@ -223,14 +235,20 @@ def make_lift_file(path: Path, num_demos: int = 6, steps: int = 15, seed: int = 
     env = common.RobosuiteEnv(lift_env_args())
     raw = env.env
     rng = np.random.default_rng(seed)
-    keys = {"robot0_eef_pos": "robot0_eef_pos", "robot0_eef_quat": "robot0_eef_quat",
-            "robot0_gripper_qpos": "robot0_gripper_qpos", "object": "object-state",
-            "robot0_joint_pos": "robot0_joint_pos"}  # the last one is extra: parsers must ignore it
+    keys = {
+        "robot0_eef_pos": "robot0_eef_pos",
+        "robot0_eef_quat": "robot0_eef_quat",
+        "robot0_gripper_qpos": "robot0_gripper_qpos",
+        "object": "object-state",
+        "robot0_joint_pos": "robot0_joint_pos",
+    }  # the last one is extra: parsers must ignore it
     demos = []
     for d in range(num_demos):
         flat, _ = env.reset(seed=seed * 1000 + d)  # seeds robosuite's placement sampler, then resets
         obs = raw._get_observations()  # a pure read (force_update=True would perturb the next step)
-        assert np.array_equal(flat, np.concatenate([obs[keys[k]] for k in common.ROBOMIMIC_OBS_KEYS]).astype(np.float32))
+        assert np.array_equal(
+            flat, np.concatenate([obs[keys[k]] for k in common.ROBOMIMIC_OBS_KEYS]).astype(np.float32)
+        )
         trail = [obs]
         actions = []
         for _ in range(steps):
@@ -241,13 +259,15 @@ def make_lift_file(path: Path, num_demos: int = 6, steps: int = 15, seed: int = 
             actions.append(action)
         rewards = rng.uniform(0.0, 0.5, steps).astype(np.float32) if shaped else np.zeros(steps, dtype=np.float32)
         rewards[successes.get(d, [])] = 1.0
-        demos.append(dict(
-            obs={k: np.stack([o[v] for o in trail[:-1]]).astype(np.float32) for k, v in keys.items()},
-            next_obs={k: np.stack([o[v] for o in trail[1:]]).astype(np.float32) for k, v in keys.items()},
-            actions=np.asarray(actions, dtype=np.float32),
-            rewards=rewards,
-            dones=(rewards == 1.0).astype(np.int64),
-        ))
+        demos.append(
+            dict(
+                obs={k: np.stack([o[v] for o in trail[:-1]]).astype(np.float32) for k, v in keys.items()},
+                next_obs={k: np.stack([o[v] for o in trail[1:]]).astype(np.float32) for k, v in keys.items()},
+                actions=np.asarray(actions, dtype=np.float32),
+                rewards=rewards,
+                dones=(rewards == 1.0).astype(np.int64),
+            )
+        )
     env.close()
     return write_robomimic(path, demos, LIFT_ENV_ARGS_JSON)
 
@@ -289,15 +309,27 @@ def training_drift(module, paths, steps=6000, first=1000, **args):
         row = []
         for n in (first, steps):
             with tempfile.TemporaryDirectory() as tmp:
-                run = module.Args(**{"device": "cpu", **args}, dataset=str(path), epochs=1, steps_per_epoch=n,
-                                  final_eval_episodes=1, eval_envs=1, eval_workers=0, run_dir=f"{tmp}/run")
+                run = module.Args(
+                    **{"device": "cpu", **args},
+                    dataset=str(path),
+                    epochs=1,
+                    steps_per_epoch=n,
+                    final_eval_episodes=1,
+                    eval_envs=1,
+                    eval_workers=0,
+                    run_dir=f"{tmp}/run",
+                )
                 row.append(module.main(run)["grad_steps_per_s"])
         rates[path] = row
     base = rates[paths[0]][1]
-    print(f"\n{module.__name__}.py training over {steps} steps ({', '.join(f'{k}={v}' for k, v in args.items()) or 'defaults'}):")
+    print(
+        f"\n{module.__name__}.py training over {steps} steps ({', '.join(f'{k}={v}' for k, v in args.items()) or 'defaults'}):"
+    )
     for path, (start, whole) in rates.items():
-        print(f"  {Path(path).stem:>22}: first {first} steps {start:8.1f} steps/s, all {steps} {whole:8.1f} steps/s "
-              f"(whole/first {whole / start:.2f}), vs {Path(paths[0]).stem} {whole / base:.2f}")
+        print(
+            f"  {Path(path).stem:>22}: first {first} steps {start:8.1f} steps/s, all {steps} {whole:8.1f} steps/s "
+            f"(whole/first {whole / start:.2f}), vs {Path(paths[0]).stem} {whole / base:.2f}"
+        )
     return rates
 
 

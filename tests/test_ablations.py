@@ -23,7 +23,9 @@ def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, ro
     sparse, dense = common.load_dataset(str(d4rl_file)), common.load_dataset(str(d4rl_file), reward="dense")
     assert dense.reward == "dense" and sparse.reward == "sparse"
     np.testing.assert_array_equal(dense.rewards, file_rewards.astype(np.float64))
-    np.testing.assert_array_equal(sparse.rewards, common.sparsify(file_rewards, sparse.traj_starts, sparse.traj_lengths))
+    np.testing.assert_array_equal(
+        sparse.rewards, common.sparsify(file_rewards, sparse.traj_starts, sparse.traj_lengths)
+    )
     np.testing.assert_array_equal(dense.traj_returns, sparse.traj_returns)  # the filter ranks by the same returns
     with h5py.File(robomimic_dense_file, "r") as f:
         demos = sorted(f["data"].keys(), key=lambda d: int(d.split("_")[1]))
@@ -58,8 +60,17 @@ def test_robosuite_pays_the_reward_mode_and_dts_target_drops_by_it(robomimic_fil
     assert data.make_env(check=False).dense == (reward == "dense")  # the dataset's own eval env
     env = RecordRewards(common.RobosuiteEnv(data.env_args, horizon=12))  # the same env, a short episode
     model = RecordInputs()
-    returns, _ = dt.evaluate(model, common.BatchedEnvs([env]), data, 1, 0, target_return=5.0, rtg_scale=2.0,
-                             context_len=1, device=torch.device("cpu"))
+    returns, _ = dt.evaluate(
+        model,
+        common.BatchedEnvs([env]),
+        data,
+        1,
+        0,
+        target_return=5.0,
+        rtg_scale=2.0,
+        context_len=1,
+        device=torch.device("cpu"),
+    )
     rewards = np.array(env.rewards)
     assert len(rewards) == 12 and returns[0] == pytest.approx(rewards.sum())
     if reward == "dense":  # the shaped reward (reaching the cube) pays every step, below success's 1
@@ -85,7 +96,10 @@ def test_sparse_and_dense_runs_never_share_a_folder(d4rl_file, tmp_path, monkeyp
         args.run_dir = None  # the script's own name for the run
         bc.main(args)
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == [
-        "bc__hopper_tiny__dense__s0", "bc__hopper_tiny__frac50__s0", "bc__hopper_tiny__s0"]
+        "bc__hopper_tiny__dense__s0",
+        "bc__hopper_tiny__frac50__s0",
+        "bc__hopper_tiny__s0",
+    ]
     config = json.loads((tmp_path / "runs" / "bc__hopper_tiny__dense__s0" / "config.json").read_text())
     assert config["reward"] == "dense" and config["data_fraction"] == 1.0
 
@@ -108,7 +122,9 @@ def test_without_return_conditioning_the_returns_to_go_change_nothing():
     assert torch.equal(out, model(rtg * 100 - 5, states, actions, timesteps))
     assert torch.allclose(model.act(rtg + 7, states, actions, timesteps), out[:, -1], atol=1e-6)
     conditioned = make_model().eval()  # the DT: the same change moves its actions
-    assert not torch.allclose(conditioned(rtg, states, actions, timesteps), conditioned(rtg * 100 - 5, states, actions, timesteps))
+    assert not torch.allclose(
+        conditioned(rtg, states, actions, timesteps), conditioned(rtg * 100 - 5, states, actions, timesteps)
+    )
 
 
 def test_dt_trains_and_evaluates_without_return_conditioning(d4rl_file, tmp_path):
@@ -126,8 +142,8 @@ def test_a_data_fraction_keeps_whole_trajectories_the_same_for_every_algorithm(d
     for start, length in zip(half.traj_starts, half.traj_lengths):
         s, n = full_trajs[tuple(half.observations[start])]
         assert n == length
-        np.testing.assert_array_equal(half.observations[start:start + length], full.observations[s:s + n])
-        np.testing.assert_array_equal(half.rewards[start:start + length], full.rewards[s:s + n])
+        np.testing.assert_array_equal(half.observations[start : start + length], full.observations[s : s + n])
+        np.testing.assert_array_equal(half.rewards[start : start + length], full.rewards[s : s + n])
     again = common.load_dataset(str(d4rl_file), data_fraction=0.5, seed=3)
     np.testing.assert_array_equal(again.observations, half.observations)
     other = common.load_dataset(str(d4rl_file), data_fraction=0.5, seed=4)
@@ -153,9 +169,19 @@ def test_dense_robomimic_dt_targets_the_best_demo_return(robomimic_dense_file, t
     """Shaped robomimic returns have no published target: DT aims at the data's best trajectory
     return, which also scales the returns-to-go into [0, 1]."""
     data = common.load_dataset(str(robomimic_dense_file), reward="dense")
-    best = max(data.rewards[s:s + n].sum() for s, n in zip(data.traj_starts, data.traj_lengths))
+    best = max(data.rewards[s : s + n].sum() for s, n in zip(data.traj_starts, data.traj_lengths))
     assert best > 1  # more than a success's 1: the test can tell the two defaults apart
-    summary = dt.main(tiny_args(dt, robomimic_dense_file, tmp_path / "run", reward="dense", epochs=1,
-                                eval_episodes=1, final_eval_episodes=1, eval_envs=1))
+    summary = dt.main(
+        tiny_args(
+            dt,
+            robomimic_dense_file,
+            tmp_path / "run",
+            reward="dense",
+            epochs=1,
+            eval_episodes=1,
+            final_eval_episodes=1,
+            eval_envs=1,
+        )
+    )
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert summary["target_return"] == [best] and config["rtg_scale"] == best

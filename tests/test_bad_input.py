@@ -34,18 +34,38 @@ def bad_files(tmp_path_factory, d4rl_file, robomimic_file):
 
 
 # robosuite's check is common.py's, the same for every script: two scripts carry it (a robosuite env takes seconds)
-CASES = [(s, c) for s in SCRIPTS for c in ("nan", "env")] + [("bc", "layout14"), ("dt", "layout14")] + \
-        [("dt", "dense_on_sparse"), ("dt", "context_len"), ("fdt", "context_len")] + \
-        [(s, c) for s in ("fbc", "fdt") for c in ("no_success", "top_percent", "top_percent_robomimic")]
+CASES = (
+    [(s, c) for s in SCRIPTS for c in ("nan", "env")]
+    + [("bc", "layout14"), ("dt", "layout14")]
+    + [("dt", "dense_on_sparse"), ("dt", "context_len"), ("fdt", "context_len")]
+    + [(s, c) for s in ("fbc", "fdt") for c in ("no_success", "top_percent", "top_percent_robomimic")]
+)
 
 
 @pytest.mark.parametrize("script, case", CASES)
 def test_late_bad_input_is_one_line_and_leaves_nothing(script, case, bad_files, tmp_path):
     path, extra, expected = bad_files[case]
     run = tmp_path / "run"
-    result = subprocess.run([sys.executable, str(ROOT / "algos" / f"{script}.py"), "--dataset", str(path), "--device", "cpu",
-                             "--eval-envs", "1", "--eval-workers", "0", "--run-dir", str(run), *extra],
-                            capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "algos" / f"{script}.py"),
+            "--dataset",
+            str(path),
+            "--device",
+            "cpu",
+            "--eval-envs",
+            "1",
+            "--eval-workers",
+            "0",
+            "--run-dir",
+            str(run),
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 1, result.stderr[-2000:]
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and expected in errors[0], result.stderr[-2000:]

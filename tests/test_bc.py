@@ -24,8 +24,19 @@ SUMMARY_KEYS = {"best_score", "final_score", "params", "train_seconds", "eval_se
 
 def tiny(module, dataset, run_dir, **overrides):
     """Args of a run small enough for a test."""
-    fields = dict(dataset=str(dataset), run_dir=str(run_dir), device="cpu", epochs=2, steps_per_epoch=5,
-                  batch_size=16, hidden_dim=32, eval_every=1, eval_episodes=2, final_eval_episodes=3, eval_envs=2)
+    fields = dict(
+        dataset=str(dataset),
+        run_dir=str(run_dir),
+        device="cpu",
+        epochs=2,
+        steps_per_epoch=5,
+        batch_size=16,
+        hidden_dim=32,
+        eval_every=1,
+        eval_episodes=2,
+        final_eval_episodes=3,
+        eval_envs=2,
+    )
     fields.update(overrides)
     return module.Args(**fields)
 
@@ -41,7 +52,9 @@ def test_d4rl_end_to_end_in_hopper(module, d4rl_file, tmp_path):
     assert summary["final_score"] == pytest.approx(float(rows[-1]["score"]))
     assert summary["best_score"] == pytest.approx(max(float(r["score"]) for r in rows))
     # the score is Hopper's normalized dense return
-    assert float(rows[-1]["score"]) == pytest.approx(common.normalized_score("Hopper-v4", float(rows[-1]["return_mean"])))
+    assert float(rows[-1]["score"]) == pytest.approx(
+        common.normalized_score("Hopper-v4", float(rows[-1]["return_mean"]))
+    )
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["algo"] == module.__name__ and config["normalize_states"] is True
     assert (tmp_path / "run" / "checkpoint.pt").exists()
@@ -66,9 +79,16 @@ def dataset_with_returns(returns, benchmark="d4rl"):
     starts = np.arange(len(returns)) * 3
     n = 3 * len(returns)
     return common.OfflineDataset(
-        name="hand", benchmark=benchmark, env_id="Hopper-v4", observations=np.arange(n, dtype=np.float32)[:, None],
-        actions=np.zeros((n, 1), np.float32), next_observations=np.zeros((n, 1), np.float32),
-        rewards=np.zeros(n), terminals=np.zeros(n, bool), traj_starts=starts, traj_lengths=lengths,
+        name="hand",
+        benchmark=benchmark,
+        env_id="Hopper-v4",
+        observations=np.arange(n, dtype=np.float32)[:, None],
+        actions=np.zeros((n, 1), np.float32),
+        next_observations=np.zeros((n, 1), np.float32),
+        rewards=np.zeros(n),
+        terminals=np.zeros(n, bool),
+        traj_starts=starts,
+        traj_lengths=lengths,
         traj_returns=np.asarray(returns, dtype=np.float64),
     )
 
@@ -135,13 +155,31 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
 
 @pytest.mark.parametrize("name", ["bc", "fbc"])
 def test_resume_after_kill_equals_uninterrupted(name, d4rl_file, tmp_path):
-    common_args = ["--dataset", str(d4rl_file), "--device", "cpu", "--epochs", "6", "--steps-per-epoch", "60",
-                   "--eval-every", "1", "--eval-episodes", "2", "--final-eval-episodes", "2", "--eval-envs", "2"]
+    common_args = [
+        "--dataset",
+        str(d4rl_file),
+        "--device",
+        "cpu",
+        "--epochs",
+        "6",
+        "--steps-per-epoch",
+        "60",
+        "--eval-every",
+        "1",
+        "--eval-episodes",
+        "2",
+        "--final-eval-episodes",
+        "2",
+        "--eval-envs",
+        "2",
+    ]
     script = [sys.executable, str(ROOT / "algos" / f"{name}.py")]
     subprocess.run(script + common_args + ["--run-dir", str(tmp_path / "full")], check=True, capture_output=True)
 
     run = tmp_path / "killed"
-    proc = subprocess.Popen(script + common_args + ["--run-dir", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        script + common_args + ["--run-dir", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.time() + 120
     while not ((run / "evals.csv").exists() and len(read_evals(run)) >= 2) and time.time() < deadline:
         time.sleep(0.05)
@@ -158,7 +196,9 @@ def test_resume_after_kill_equals_uninterrupted(name, d4rl_file, tmp_path):
     # epoch it continued after, and the rows written before the kill keep their wall-clock times
     continued_after = int(re.search(r"resuming \S+ after epoch (\d+)", resumed.stdout).group(1))
     assert 1 <= continued_after <= len(before_kill)
-    assert [r["wall_s"] for r in read_evals(run)[:continued_after]] == [r["wall_s"] for r in before_kill[:continued_after]]
+    assert [r["wall_s"] for r in read_evals(run)[:continued_after]] == [
+        r["wall_s"] for r in before_kill[:continued_after]
+    ]
     assert numbers(read_evals(run)) == numbers(read_evals(tmp_path / "full"))
     full, again = (json.loads((d / "summary.json").read_text()) for d in (tmp_path / "full", run))
     assert (full["best_score"], full["final_score"]) == (again["best_score"], again["final_score"])
@@ -185,13 +225,19 @@ def test_nan_loss_stops_with_the_step_and_keeps_last_checkpoint(tmp_path):
     assert not (tmp_path / "run" / "summary.json").exists()
 
 
-@pytest.mark.parametrize("dataset, expected", [
-    ("nope", "unknown dataset 'nope'"),
-    ("/no/such/file.hdf5", "no such file"),
-])
+@pytest.mark.parametrize(
+    "dataset, expected",
+    [
+        ("nope", "unknown dataset 'nope'"),
+        ("/no/such/file.hdf5", "no such file"),
+    ],
+)
 def test_script_bad_input_is_one_line(dataset, expected, tmp_path):
-    result = subprocess.run([sys.executable, str(ROOT / "algos" / "fbc.py"), "--dataset", dataset,
-                             "--run-dir", str(tmp_path / "run")], capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "algos" / "fbc.py"), "--dataset", dataset, "--run-dir", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 1
     assert result.stderr.strip().count("\n") == 0 and result.stderr.startswith("error: ") and expected in result.stderr
     assert not (tmp_path / "run").exists()
@@ -215,8 +261,17 @@ def test_every_script_flushes_subnormal_floats(name, d4rl_file, tmp_path):
     torch.set_flush_denormal(False)
     subnormal = torch.tensor([1e-39])  # made after the flag is off: made while on, it would be stored as 0
     assert (subnormal * 1.0).item() != 0.0
-    fields = dict(dataset=str(d4rl_file), run_dir=str(tmp_path / "run"), device="cpu", epochs=1, steps_per_epoch=1,
-                  batch_size=8, eval_episodes=1, final_eval_episodes=1, eval_envs=1)
+    fields = dict(
+        dataset=str(d4rl_file),
+        run_dir=str(tmp_path / "run"),
+        device="cpu",
+        epochs=1,
+        steps_per_epoch=1,
+        batch_size=8,
+        eval_episodes=1,
+        final_eval_episodes=1,
+        eval_envs=1,
+    )
     if name == "cql":
         fields.update(actor_hidden_dims=(16,), critic_hidden_dims=(16,))
     module.main(module.Args(**fields))

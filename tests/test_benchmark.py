@@ -15,18 +15,36 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmark.sh"
 PAPER_ALGOS = ["bc", "cql", "dt", "fbc", "fdt"]
-PAPER_DATASETS = [f"{e}-{s}" for e in ("halfcheetah", "hopper", "walker2d") for s in ("medium", "medium-replay", "medium-expert")]
+PAPER_DATASETS = [
+    f"{e}-{s}" for e in ("halfcheetah", "hopper", "walker2d") for s in ("medium", "medium-replay", "medium-expert")
+]
 PAPER_DATASETS += ["lift-mg", "can-mg"]
-TINY = ["--epochs", "1", "--steps-per-epoch", "2", "--eval-episodes", "1", "--final-eval-episodes", "1",
-        "--eval-envs", "1", "--device", "cpu"]
+TINY = [
+    "--epochs",
+    "1",
+    "--steps-per-epoch",
+    "2",
+    "--eval-episodes",
+    "1",
+    "--final-eval-episodes",
+    "1",
+    "--eval-envs",
+    "1",
+    "--device",
+    "cpu",
+]
 
 
 def bench(*args, cwd, env=None, timeout=120):
-    full_env = {k: v for k, v in os.environ.items()
-                if k not in ("ALGOS", "DATASETS", "SEEDS", "JOBS", "RUNS", "RESULTS", "PROFILE")}
+    full_env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("ALGOS", "DATASETS", "SEEDS", "JOBS", "RUNS", "RESULTS", "PROFILE")
+    }
     full_env.update({"PYTHON": sys.executable, **(env or {})})
-    return subprocess.run(["bash", str(SCRIPT), *args], cwd=cwd, env=full_env, capture_output=True, text=True,
-                          timeout=timeout)
+    return subprocess.run(
+        ["bash", str(SCRIPT), *args], cwd=cwd, env=full_env, capture_output=True, text=True, timeout=timeout
+    )
 
 
 def commands(stdout):
@@ -57,14 +75,29 @@ def test_dry_run_overrides_by_environment_and_by_flags_agree(tmp_path):
     lift = tmp_path / "data" / "lift_mg_like.hdf5"
     env = {"ALGOS": "bc fbc", "DATASETS": f"Hopper-Medium-v2 {lift}", "SEEDS": "3 7", "RUNS": str(tmp_path / "r")}
     by_env = bench("--dry-run", "--", "--device", "cpu", "--track", cwd=tmp_path, env=env)
-    by_flags = bench("--dry-run", "--algos", "bc fbc", "--datasets", f"Hopper-Medium-v2 {lift}", "--seeds", "3 7",
-                     "--runs", str(tmp_path / "r"), "--", "--device", "cpu", "--track", cwd=tmp_path)
+    by_flags = bench(
+        "--dry-run",
+        "--algos",
+        "bc fbc",
+        "--datasets",
+        f"Hopper-Medium-v2 {lift}",
+        "--seeds",
+        "3 7",
+        "--runs",
+        str(tmp_path / "r"),
+        "--",
+        "--device",
+        "cpu",
+        "--track",
+        cwd=tmp_path,
+    )
     assert by_env.returncode == 0 and by_flags.returncode == 0, by_env.stderr + by_flags.stderr
     assert commands(by_env.stdout) == commands(by_flags.stdout)
     cmds = commands(by_env.stdout)
     names = {"Hopper-Medium-v2": "hopper-medium", str(lift): "lift_mg_like"}  # registered name / file stem
-    assert {run_key(c) for c in cmds} == {(a, d, s, f"{tmp_path}/r/{a}__{names[d]}__s{s}")
-                                          for a in ("bc", "fbc") for d in names for s in (3, 7)}
+    assert {run_key(c) for c in cmds} == {
+        (a, d, s, f"{tmp_path}/r/{a}__{names[d]}__s{s}") for a in ("bc", "fbc") for d in names for s in (3, 7)
+    }
     assert all(c[-3:] == ["--device", "cpu", "--track"] for c in cmds)  # passed through, last
     assert "warning: no such file" in by_env.stderr  # the file does not exist: a dry run only warns
 
@@ -73,8 +106,9 @@ def test_dry_run_quick_profile_adds_small_budgets_that_extra_arguments_override(
     proc = bench("--quick", "--dry-run", "--", "--epochs", "3", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     cmds = commands(proc.stdout)
-    assert {run_key(c)[:3] for c in cmds} == {(a, d, s) for a in ("bc", "fbc") for d in ("hopper-medium-replay", "hopper-medium-expert")
-                                              for s in (0, 1, 2)}
+    assert {run_key(c)[:3] for c in cmds} == {
+        (a, d, s) for a in ("bc", "fbc") for d in ("hopper-medium-replay", "hopper-medium-expert") for s in (0, 1, 2)
+    }
     for cmd in cmds:
         assert "--steps-per-epoch" in cmd and "--eval-episodes" in cmd and "--final-eval-episodes" in cmd
         assert cmd[-2:] == ["--epochs", "3"]  # after the profile's --epochs, so it wins
@@ -86,12 +120,21 @@ def opt_value(cmd, flag):
     return cmd[len(cmd) - 1 - cmd[::-1].index(flag) + 1]
 
 
-@pytest.mark.parametrize("profile, runs", [("paper", "runs"), ("quick", "runs-quick"), ("filter-quick", "runs-quick"),
-                                           ("filter", "runs"), ("cost", "runs-cost")])
+@pytest.mark.parametrize(
+    "profile, runs",
+    [
+        ("paper", "runs"),
+        ("quick", "runs-quick"),
+        ("filter-quick", "runs-quick"),
+        ("filter", "runs"),
+        ("cost", "runs-cost"),
+    ],
+)
 def test_each_budget_has_its_own_run_folders(tmp_path, profile, runs):
     """A finished quick run in runs/ would be skipped by a paper sweep as its own: budgets never share one."""
-    proc = bench("--profile", profile, "--algos", "fbc", "--datasets", "hopper-medium", "--seeds", "0", "--dry-run",
-                 cwd=tmp_path)
+    proc = bench(
+        "--profile", profile, "--algos", "fbc", "--datasets", "hopper-medium", "--seeds", "0", "--dry-run", cwd=tmp_path
+    )
     assert proc.returncode == 0, proc.stderr
     assert {str(Path(run_key(c)[3]).parent) for c in commands(proc.stdout)} == {runs}
 
@@ -105,8 +148,9 @@ def test_quick_dt_learns_and_the_cost_profile_keeps_the_cost_only_budget(tmp_pat
     proc = bench("--profile", "cost", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     cost = commands(proc.stdout)
-    assert {run_key(c)[:3] for c in cost} == {(a, d, s) for a in PAPER_ALGOS
-                                              for d in ("hopper-medium-replay", "hopper-medium-expert") for s in (0, 1, 2)}
+    assert {run_key(c)[:3] for c in cost} == {
+        (a, d, s) for a in PAPER_ALGOS for d in ("hopper-medium-replay", "hopper-medium-expert") for s in (0, 1, 2)
+    }
     for cmd in quick + cost:
         assert_parses(cmd)
     for cmd in cost:
@@ -131,22 +175,28 @@ def test_dry_run_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
     assert "# 3 to run, 1 finished" in proc.stdout
 
 
-@pytest.mark.parametrize("args, message", [
-    (["--bogus"], "unknown option --bogus"),
-    (["--datasets", "hopper-tiny"], "unknown dataset 'hopper-tiny'"),
-    (["--seeds", "one"], "seeds must be integers"),
-    (["--jobs", "0"], "JOBS must be a positive integer"),
-    (["--profile", "fast"], "unknown profile 'fast'"),
-    (["--profile", "filter-quick", "--datasets", "hopper-medium lift-mg"], "sweeps --top-percent, which is for D4RL"),
-    (["--", "--reward", "dense"], "use --profile dense"),
-    (["--", "--device", "cpu", "--top-percent=5"], "use --profile filter"),
-    (["--", "--condition-on-return", "False"], "use --profile conditioning"),
-    (["--", "--data-fraction", "0.5"], "use --profile data-size"),
-    (["--", "--run-dir", "x"], "benchmark.sh names each run's folder"),
-    (["--", "--top_percent", "5"], "use --profile filter"),  # tyro's other spelling
-    (["--", "--seed=3"], "benchmark.sh names each run's folder"),
-    (["--profile", "dense", "--datasets", "hopper-medium can-mg"], "name can-mg-dense instead"),
-])
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--bogus"], "unknown option --bogus"),
+        (["--datasets", "hopper-tiny"], "unknown dataset 'hopper-tiny'"),
+        (["--seeds", "one"], "seeds must be integers"),
+        (["--jobs", "0"], "JOBS must be a positive integer"),
+        (["--profile", "fast"], "unknown profile 'fast'"),
+        (
+            ["--profile", "filter-quick", "--datasets", "hopper-medium lift-mg"],
+            "sweeps --top-percent, which is for D4RL",
+        ),
+        (["--", "--reward", "dense"], "use --profile dense"),
+        (["--", "--device", "cpu", "--top-percent=5"], "use --profile filter"),
+        (["--", "--condition-on-return", "False"], "use --profile conditioning"),
+        (["--", "--data-fraction", "0.5"], "use --profile data-size"),
+        (["--", "--run-dir", "x"], "benchmark.sh names each run's folder"),
+        (["--", "--top_percent", "5"], "use --profile filter"),  # tyro's other spelling
+        (["--", "--seed=3"], "benchmark.sh names each run's folder"),
+        (["--profile", "dense", "--datasets", "hopper-medium can-mg"], "name can-mg-dense instead"),
+    ],
+)
 def test_bad_choices_are_refused_before_anything_runs(tmp_path, args, message):
     proc = bench("--dry-run", *args, cwd=tmp_path)
     assert proc.returncode == 2 and message in proc.stderr
@@ -158,8 +208,14 @@ def test_a_missing_script_is_refused_in_a_real_run(tmp_path):
 
 
 def test_tiny_sweep_skips_finished_runs_and_resumes_an_interrupted_one(tmp_path, d4rl_file):
-    env = {"ALGOS": "bc fbc", "DATASETS": str(d4rl_file), "SEEDS": "0", "JOBS": "2",
-           "RUNS": str(tmp_path / "runs"), "RESULTS": str(tmp_path / "results")}
+    env = {
+        "ALGOS": "bc fbc",
+        "DATASETS": str(d4rl_file),
+        "SEEDS": "0",
+        "JOBS": "2",
+        "RUNS": str(tmp_path / "runs"),
+        "RESULTS": str(tmp_path / "results"),
+    }
     runs = tmp_path / "runs"
     first = bench("--", *TINY, cwd=tmp_path, env=env, timeout=300)
     assert first.returncode == 0, first.stdout + first.stderr
@@ -168,7 +224,9 @@ def test_tiny_sweep_skips_finished_runs_and_resumes_an_interrupted_one(tmp_path,
         assert (run / "summary.json").exists()
         log = (run / "log.txt").read_text()
         assert log.startswith("=== ") and f"--run-dir {run}" in log.splitlines()[0] and "best score" in log
-    assert (tmp_path / "results" / "report.md").exists() and "## Other datasets" in first.stdout  # hopper_tiny: no split in its name
+    assert (
+        tmp_path / "results" / "report.md"
+    ).exists() and "## Other datasets" in first.stdout  # hopper_tiny: no split in its name
 
     # started again: nothing reruns (logs and summaries untouched)
     stamps = {p: p.stat().st_mtime_ns for run in done for p in (run / "log.txt", run / "summary.json")}
@@ -182,8 +240,15 @@ def test_tiny_sweep_skips_finished_runs_and_resumes_an_interrupted_one(tmp_path,
     env1 = {**env, "ALGOS": "bc", "SEEDS": "1"}
     run = runs / "bc__hopper_tiny__s1"
     full_env = {**{k: v for k, v in os.environ.items() if k not in env}, "PYTHON": sys.executable, **env1}
-    sweep = subprocess.Popen(["bash", str(SCRIPT), "--no-report", "--", *long], cwd=tmp_path, env=full_env,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    sweep = subprocess.Popen(
+        ["bash", str(SCRIPT), "--no-report", "--", *long],
+        cwd=tmp_path,
+        env=full_env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     try:
         deadline = time.time() + 120
         while not (run / "checkpoint.pt").exists() and time.time() < deadline and sweep.poll() is None:
@@ -225,24 +290,35 @@ def test_a_failed_run_is_reported_with_its_log_and_does_not_stop_the_others(tmp_
 def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
     # the interpreter named in PYTHON records where each run was placed and when it ran, around the real one
     wrapper = tmp_path / "python"
-    wrapper.write_text("#!/usr/bin/env bash\n"
-                       'log="$(dirname "$0")/placements.txt"\n'
-                       f'echo "$CUDA_VISIBLE_DEVICES $({sys.executable} -c "import os; print(*sorted(os.sched_getaffinity(0)))")"'
-                       ' >> "$log"\n'
-                       'echo "start $(date +%s.%N) $OMP_NUM_THREADS" >> "$log"\n'
-                       f'{sys.executable} "$@"; rc=$?\n'
-                       'echo "end $(date +%s.%N)" >> "$log"\n'
-                       'exit $rc\n')
+    wrapper.write_text(
+        "#!/usr/bin/env bash\n"
+        'log="$(dirname "$0")/placements.txt"\n'
+        f'echo "$CUDA_VISIBLE_DEVICES $({sys.executable} -c "import os; print(*sorted(os.sched_getaffinity(0)))")"'
+        ' >> "$log"\n'
+        'echo "start $(date +%s.%N) $OMP_NUM_THREADS" >> "$log"\n'
+        f'{sys.executable} "$@"; rc=$?\n'
+        'echo "end $(date +%s.%N)" >> "$log"\n'
+        "exit $rc\n"
+    )
     wrapper.chmod(0o755)
-    env = {"ALGOS": "bc fbc", "DATASETS": str(d4rl_file), "SEEDS": "0 1", "JOBS": "2", "GPUS": "3 5",
-           "RUNS": str(tmp_path / "runs")}
+    env = {
+        "ALGOS": "bc fbc",
+        "DATASETS": str(d4rl_file),
+        "SEEDS": "0 1",
+        "JOBS": "2",
+        "GPUS": "3 5",
+        "RUNS": str(tmp_path / "runs"),
+    }
     proc = bench("--no-report", "--", *TINY, cwd=tmp_path, env={**env, "PYTHON": str(wrapper)}, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     starts = [line for line in proc.stdout.splitlines() if "] start " in line]
     assert len(starts) == 4 and starts[0].endswith("(GPU 3)") and starts[1].endswith("(GPU 5)")
     lines = (tmp_path / "placements.txt").read_text().splitlines()
-    events = sorted((float(line.split()[1]), +1 if line.startswith("start") else -1) for line in lines
-                    if line.startswith(("start ", "end ")))
+    events = sorted(
+        (float(line.split()[1]), +1 if line.startswith("start") else -1)
+        for line in lines
+        if line.startswith(("start ", "end "))
+    )
     running = np.cumsum([step for _, step in events])
     assert running.max() == 2  # JOBS=2 runs at once, never more
     cores = sorted(os.sched_getaffinity(0))
@@ -261,19 +337,44 @@ D4RL_SETS = [d for d in PAPER_DATASETS if not d.endswith("-mg")]
 
 def conditioning_settings(dataset):  # K = 1, 5, 20 with and without returns; with returns at the paper's K is "-"
     paper_k = 1 if dataset.startswith(("lift", "can")) else 20
-    return {**{("-" if k == paper_k else f"k{k}"): ([] if k == paper_k else ["--context-len", str(k)]) for k in (1, 5, 20)},
-            **{f"k{k}-noreturn": ["--context-len", str(k), "--condition-on-return", "False"] for k in (1, 5, 20)}}
+    return {
+        **{("-" if k == paper_k else f"k{k}"): ([] if k == paper_k else ["--context-len", str(k)]) for k in (1, 5, 20)},
+        **{f"k{k}-noreturn": ["--context-len", str(k), "--condition-on-return", "False"] for k in (1, 5, 20)},
+    }
 
 
-@pytest.mark.parametrize("profile, algos, datasets, settings", [
-    ("dense", PAPER_ALGOS, D4RL_SETS + ["lift-mg-dense", "can-mg-dense"], lambda d: {"dense": ["--reward", "dense"]}),
-    ("filter", ["fbc", "fdt"], D4RL_SETS,
-     lambda d: {("-" if p == 10 else f"top{p}"): ([] if p == 10 else ["--top-percent", str(p)]) for p in (1, 2, 5, 10, 25, 50, 100)}),
-    ("conditioning", ["dt", "fdt"], PAPER_DATASETS, conditioning_settings),
-    ("data-size", ["fbc", "dt"], PAPER_DATASETS,
-     lambda d: {"frac10": ["--data-fraction", "0.1"], "frac25": ["--data-fraction", "0.25"],
-                "frac50": ["--data-fraction", "0.5"], "-": []}),
-])
+@pytest.mark.parametrize(
+    "profile, algos, datasets, settings",
+    [
+        (
+            "dense",
+            PAPER_ALGOS,
+            D4RL_SETS + ["lift-mg-dense", "can-mg-dense"],
+            lambda d: {"dense": ["--reward", "dense"]},
+        ),
+        (
+            "filter",
+            ["fbc", "fdt"],
+            D4RL_SETS,
+            lambda d: {
+                ("-" if p == 10 else f"top{p}"): ([] if p == 10 else ["--top-percent", str(p)])
+                for p in (1, 2, 5, 10, 25, 50, 100)
+            },
+        ),
+        ("conditioning", ["dt", "fdt"], PAPER_DATASETS, conditioning_settings),
+        (
+            "data-size",
+            ["fbc", "dt"],
+            PAPER_DATASETS,
+            lambda d: {
+                "frac10": ["--data-fraction", "0.1"],
+                "frac25": ["--data-fraction", "0.25"],
+                "frac50": ["--data-fraction", "0.5"],
+                "-": [],
+            },
+        ),
+    ],
+)
 def test_each_ablation_profile_lists_its_runs(tmp_path, profile, algos, datasets, settings):
     """Each setting's run, in <algo>__<dataset>__<setting>__s<seed> with the setting's flags; the
     paper's own value ("-") is the paper sweep's run: its folder and no flags, so it is shared."""
@@ -281,21 +382,29 @@ def test_each_ablation_profile_lists_its_runs(tmp_path, profile, algos, datasets
     assert proc.returncode == 0, proc.stderr
     cmds = commands(proc.stdout)
     folder = lambda a, d, name, s: f"runs/{a}__{d}__s{s}" if name == "-" else f"runs/{a}__{d}__{name}__s{s}"  # noqa: E731
-    expected = {(a, d, s, folder(a, d, name, s), tuple(flags))
-                for a in algos for d in datasets for s in range(5) for name, flags in settings(d).items()}
+    expected = {
+        (a, d, s, folder(a, d, name, s), tuple(flags))
+        for a in algos
+        for d in datasets
+        for s in range(5)
+        for name, flags in settings(d).items()
+    }
     assert {(*run_key(c), tuple(c[8:])) for c in cmds} == expected  # paper budgets: the setting's flags only
     quick = commands(bench("--profile", f"{profile}-quick", "--dry-run", cwd=tmp_path).stdout)
     quick_algos = [a for a in algos if a != "cql"]  # CQL's quick budget measures cost only: named, not default
     assert {run_key(c)[0] for c in quick} == set(quick_algos)
-    assert len(quick) == len(quick_algos) * 2 * 3 * len(settings("hopper"))  # the quick profile's 2 Hopper sets, 3 seeds
+    assert len(quick) == len(quick_algos) * 2 * 3 * len(
+        settings("hopper")
+    )  # the quick profile's 2 Hopper sets, 3 seeds
     assert all("--steps-per-epoch" in c for c in quick)
     for cmd in {tuple(c[:2] + c[8:]) for c in cmds + quick}:  # each setting's flags as the script parses them
         assert_parses(list(cmd))
 
 
 @pytest.mark.parametrize("profile", ["dense", "filter", "conditioning", "data-size"])
-def test_a_script_run_by_hand_names_its_folder_as_the_profile_does(profile, d4rl_file, robomimic_dense_file, tmp_path,
-                                                                   monkeypatch):
+def test_a_script_run_by_hand_names_its_folder_as_the_profile_does(
+    profile, d4rl_file, robomimic_dense_file, tmp_path, monkeypatch
+):
     """Without --run-dir, a script given a profile's setting picks that profile's folder: a hand run
     and a sweep share it, and no setting lands in the paper run's folder. Each folder is marked as
     finished, so `--resume` shows which one the script picked, before it builds anything."""
@@ -329,12 +438,23 @@ def test_an_ablation_sweep_skips_the_paper_sweeps_finished_run(tmp_path):
     done = tmp_path / "runs" / "fbc__hopper-medium__s0"
     done.mkdir(parents=True)
     (done / "summary.json").write_text("{}")
-    proc = bench("--profile", "filter", "--algos", "fbc", "--datasets", "hopper-medium", "--seeds", "0", "--dry-run",
-                 cwd=tmp_path)
+    proc = bench(
+        "--profile",
+        "filter",
+        "--algos",
+        "fbc",
+        "--datasets",
+        "hopper-medium",
+        "--seeds",
+        "0",
+        "--dry-run",
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "# skip runs/fbc__hopper-medium__s0 (finished" in proc.stdout
     assert sorted(run_key(c)[3] for c in commands(proc.stdout)) == sorted(
-        f"runs/fbc__hopper-medium__top{p}__s0" for p in (1, 2, 5, 25, 50, 100))
+        f"runs/fbc__hopper-medium__top{p}__s0" for p in (1, 2, 5, 25, 50, 100)
+    )
 
 
 def assert_parses(cmd):
@@ -361,14 +481,41 @@ def test_the_scripts_run_from_outside_the_checkout_on_a_non_editable_install(tmp
     source.mkdir()
     for name in ("pyproject.toml", "README.md", "common.py"):
         shutil.copy(ROOT / name, source / name)
-    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", "--target",
-                    str(site), str(source)], check=True, capture_output=True, timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "--target",
+            str(site),
+            str(source),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     env = {**os.environ, "PYTHONPATH": str(site)}
-    where = subprocess.run([sys.executable, "-c", "import common; print(common.__file__)"], cwd=tmp_path, env=env,
-                           capture_output=True, text=True, check=True).stdout.strip()
+    where = subprocess.run(
+        [sys.executable, "-c", "import common; print(common.__file__)"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     assert Path(where).parent == site  # the installed copy, not the checkout's
     run = tmp_path / "run"
-    proc = subprocess.run([sys.executable, str(ROOT / "algos" / "bc.py"), "--dataset", str(d4rl_file), *TINY,
-                           "--run-dir", str(run)], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "algos" / "bc.py"), "--dataset", str(d4rl_file), *TINY, "--run-dir", str(run)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (run / "summary.json").exists()

@@ -359,7 +359,9 @@ def test_d4rl_split_on_terminals_or_timeouts(tmp_path, flag_dtype):
 
 
 def test_d4rl_flag_on_last_row_adds_no_empty_trajectory(tmp_path):
-    ds = common.load_dataset(str(write_d4rl(tmp_path / "hopper_a.hdf5", **d4rl_arrays([4, 6], ["terminal", "timeout"]))))
+    ds = common.load_dataset(
+        str(write_d4rl(tmp_path / "hopper_a.hdf5", **d4rl_arrays([4, 6], ["terminal", "timeout"])))
+    )
     np.testing.assert_array_equal(ds.traj_lengths, [4, 6])
     ds = common.load_dataset(str(write_d4rl(tmp_path / "hopper_b.hdf5", **d4rl_arrays([9], [None]))))
     np.testing.assert_array_equal(ds.traj_lengths, [9])
@@ -380,7 +382,8 @@ def test_d4rl_fixture_parses_like_its_flags(d4rl_file):
         # inside a trajectory, the next observation is the following row's observation
         np.testing.assert_array_equal(raw["next_observations"][s : s + n - 1], raw["observations"][s + 1 : s + n])
     np.testing.assert_allclose(
-        ds.traj_returns, [raw["rewards"][s : s + n].sum(dtype=np.float64) for s, n in zip(ds.traj_starts, ds.traj_lengths)]
+        ds.traj_returns,
+        [raw["rewards"][s : s + n].sum(dtype=np.float64) for s, n in zip(ds.traj_starts, ds.traj_lengths)],
     )
     assert ds.traj_returns.max() > 5 * ds.traj_returns.min()  # the fixture has varied returns
 
@@ -429,7 +432,7 @@ def test_robomimic_success_is_any_positive_reward(tmp_path):
 
 
 def test_robomimic_float64_and_states_accepted(tmp_path):
-    demos = [robomimic_demo(6, seed=i, rewards=[0, 0, 0, 1, 0, 0][: 6], dtype=np.float64) for i in range(3)]
+    demos = [robomimic_demo(6, seed=i, rewards=[0, 0, 0, 1, 0, 0][:6], dtype=np.float64) for i in range(3)]
     for demo in demos:
         demo["states"] = np.random.default_rng(0).standard_normal((6, 32))
     path = write_robomimic(tmp_path / "rm.hdf5", demos, LIFT_ENV_ARGS_JSON, mask=True)
@@ -520,7 +523,10 @@ def test_select_keeps_exactly_the_selected_trajectories(d4rl_file):
     np.testing.assert_array_equal(sub.traj_returns, ds.traj_returns[keep])
     assert len(sub.observations) == sub.traj_lengths.sum()
     for j, i in enumerate(np.flatnonzero(keep)):
-        a, b = slice(sub.traj_starts[j], sub.traj_starts[j] + sub.traj_lengths[j]), slice(ds.traj_starts[i], ds.traj_starts[i] + ds.traj_lengths[i])
+        a, b = (
+            slice(sub.traj_starts[j], sub.traj_starts[j] + sub.traj_lengths[j]),
+            slice(ds.traj_starts[i], ds.traj_starts[i] + ds.traj_lengths[i]),
+        )
         for key in ("observations", "actions", "next_observations", "rewards", "terminals"):
             np.testing.assert_array_equal(getattr(sub, key)[a], getattr(ds, key)[b])
     assert (sub.env_id, sub.benchmark, sub.name) == (ds.env_id, ds.benchmark, ds.name)
@@ -670,7 +676,13 @@ def test_batched_envs_stop_stepping_finished_episodes():
     for _ in range(5):
         obs, rewards, done = envs.step(np.zeros((2, 3)))
         history.append((obs.copy(), rewards.copy(), done.copy()))
-    assert [h[2].tolist() for h in history] == [[False, False], [False, False], [True, False], [True, False], [True, True]]
+    assert [h[2].tolist() for h in history] == [
+        [False, False],
+        [False, False],
+        [True, False],
+        [True, False],
+        [True, True],
+    ]
     for obs, rewards, _ in history[3:]:
         np.testing.assert_array_equal(obs[0], history[2][0][0])  # frozen after its end
         assert rewards[0] == 0
@@ -753,8 +765,10 @@ def test_a_dead_eval_worker_is_a_clear_error(d4rl_file):
     with pytest.raises(DatasetError) as excinfo:
         envs.step(np.zeros((4, 3)))
     assert time.perf_counter() - start < 10
-    assert one_line(excinfo) == ("evaluation worker 1 of Hopper-v4 (envs [1, 3]) died (exit code -9); "
-                                 "--eval-workers 0 steps the envs in this process")
+    assert one_line(excinfo) == (
+        "evaluation worker 1 of Hopper-v4 (envs [1, 3]) died (exit code -9); "
+        "--eval-workers 0 steps the envs in this process"
+    )
     assert not envs.workers and not process.is_alive()
 
 
@@ -1005,8 +1019,10 @@ def test_download_resumes_through_a_redirect(http_server, tmp_path):
     http_server.set_mode("redirect")
     common.download(url, target)
     assert target.read_bytes() == data and not part.exists()
-    assert [(r["path"], r["range"]) for r in http_server.requests] == [("/a.hdf5", "bytes=70000-"),
-                                                                       ("/moved/a.hdf5", "bytes=70000-")]
+    assert [(r["path"], r["range"]) for r in http_server.requests] == [
+        ("/a.hdf5", "bytes=70000-"),
+        ("/moved/a.hdf5", "bytes=70000-"),
+    ]
 
 
 def test_download_without_content_length_keeps_all_bytes(http_server, tmp_path):
@@ -1038,8 +1054,11 @@ def test_a_robosuite_14_controller_config_plays_as_its_15_form():
     no "body_parts"); robosuite 1.5 rejects it as such. Converted, it must steer the robot exactly as
     the 1.5 config of the same controller does."""
     new = lift_env_args()
-    right = {k: v for k, v in new["env_kwargs"]["controller_configs"]["body_parts"]["right"].items()
-             if k not in ("gripper", "input_type", "input_ref_frame")}
+    right = {
+        k: v
+        for k, v in new["env_kwargs"]["controller_configs"]["body_parts"]["right"].items()
+        if k not in ("gripper", "input_type", "input_ref_frame")
+    }
     old = json.loads(json.dumps(new))
     old["env_kwargs"]["controller_configs"] = {**right, "control_delta": True}  # the 1.4 layout
     trails = []

@@ -20,8 +20,17 @@ import cql
 from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
 
 ROOT = Path(__file__).resolve().parents[1]
-SUMMARY_KEYS = {"best_score", "final_score", "final_return_mean", "params", "train_seconds", "eval_seconds",
-                "grad_steps_per_s", "num_trajectories", "num_transitions"}
+SUMMARY_KEYS = {
+    "best_score",
+    "final_score",
+    "final_return_mean",
+    "params",
+    "train_seconds",
+    "eval_seconds",
+    "grad_steps_per_s",
+    "num_trajectories",
+    "num_transitions",
+}
 SMALL_NETS = dict(actor_hidden_dims=(32, 32), critic_hidden_dims=(32, 32))
 
 
@@ -36,8 +45,19 @@ def one_torch_thread():
 
 def tiny(dataset, run_dir, **overrides):
     """Args of a run small enough for a test."""
-    fields = dict(dataset=str(dataset), run_dir=str(run_dir), device="cpu", epochs=2, steps_per_epoch=3,
-                  batch_size=32, eval_every=1, eval_episodes=2, final_eval_episodes=2, eval_envs=2, **SMALL_NETS)
+    fields = dict(
+        dataset=str(dataset),
+        run_dir=str(run_dir),
+        device="cpu",
+        epochs=2,
+        steps_per_epoch=3,
+        batch_size=32,
+        eval_every=1,
+        eval_episodes=2,
+        final_eval_episodes=2,
+        eval_envs=2,
+        **SMALL_NETS,
+    )
     fields.update(overrides)
     return cql.Args(**fields)
 
@@ -50,7 +70,9 @@ def test_d4rl_end_to_end_in_hopper(d4rl_file, tmp_path):
     assert SUMMARY_KEYS <= set(on_disk) and on_disk == summary
     assert summary["final_score"] == pytest.approx(float(rows[-1]["score"]))
     assert summary["best_score"] == pytest.approx(max(float(r["score"]) for r in rows))
-    assert float(rows[-1]["score"]) == pytest.approx(common.normalized_score("Hopper-v4", float(rows[-1]["return_mean"])))
+    assert float(rows[-1]["score"]) == pytest.approx(
+        common.normalized_score("Hopper-v4", float(rows[-1]["return_mean"]))
+    )
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     # the D4RL column of the paper's table (qf_lr, no Lagrange), CORL's state normalization
     assert config["algo"] == "cql" and config["normalize_states"] is True
@@ -63,8 +85,16 @@ def test_d4rl_end_to_end_in_hopper(d4rl_file, tmp_path):
 
 
 def test_robomimic_end_to_end_in_lift(robomimic_file, tmp_path):
-    args = tiny(robomimic_file, tmp_path / "run", epochs=1, eval_episodes=1, final_eval_episodes=1, eval_envs=1,
-                actor_hidden_dims=None, critic_hidden_dims=None)
+    args = tiny(
+        robomimic_file,
+        tmp_path / "run",
+        epochs=1,
+        eval_episodes=1,
+        final_eval_episodes=1,
+        eval_envs=1,
+        actor_hidden_dims=None,
+        critic_hidden_dims=None,
+    )
     summary = cql.main(args)
     rows = read_evals(tmp_path / "run")
     assert len(rows) == 1 and float(rows[0]["score"]) in (0.0, 1.0)  # success rate of one episode
@@ -80,15 +110,26 @@ def test_robomimic_end_to_end_in_lift(robomimic_file, tmp_path):
 
 def test_network_defaults_follow_one_reference_per_benchmark():
     d4rl, robomimic = (cql.resolve_benchmark_defaults(cql.Args(), b) for b in ("d4rl", "robomimic"))
-    assert (d4rl.actor_hidden_dims, d4rl.critic_hidden_dims, d4rl.qf_lr) == ((256, 256, 256), (256, 256, 256), 3e-4)  # CORL
-    assert (robomimic.actor_hidden_dims, robomimic.critic_hidden_dims, robomimic.qf_lr) == ((300, 400), (300, 400), 1e-3)
+    assert (d4rl.actor_hidden_dims, d4rl.critic_hidden_dims, d4rl.qf_lr) == (
+        (256, 256, 256),
+        (256, 256, 256),
+        3e-4,
+    )  # CORL
+    assert (robomimic.actor_hidden_dims, robomimic.critic_hidden_dims, robomimic.qf_lr) == (
+        (300, 400),
+        (300, 400),
+        1e-3,
+    )
     assert cql.resolve_benchmark_defaults(cql.Args(critic_hidden_dims=(64,)), "robomimic").critic_hidden_dims == (64,)
 
 
 def test_bootstrap_stops_only_at_terminal_last_steps():
     # three trajectories: done inside and at the end (robomimic success), a timeout, a D4RL terminal
-    data = SimpleNamespace(terminals=np.array([0, 1, 1, 1, 0, 0, 0, 0, 1], dtype=bool),
-                           traj_starts=np.array([0, 4, 7]), traj_lengths=np.array([4, 3, 2]))
+    data = SimpleNamespace(
+        terminals=np.array([0, 1, 1, 1, 0, 0, 0, 0, 1], dtype=bool),
+        traj_starts=np.array([0, 4, 7]),
+        traj_lengths=np.array([4, 3, 2]),
+    )
     np.testing.assert_array_equal(cql.bootstrap_stops(data), [0, 0, 0, 1, 0, 0, 0, 0, 1])
 
 
@@ -110,8 +151,9 @@ def test_actor_log_prob_is_the_squashed_gaussian_density():
     assert (actions >= torch.as_tensor(low)).all() and (actions <= torch.as_tensor(high)).all()
     mean, log_std = actor.gaussian(obs)
     D = torch.distributions
-    dist = D.TransformedDistribution(D.Normal(mean, log_std.exp()), [
-        D.TanhTransform(), D.AffineTransform(actor.act_bias, actor.act_scale)])
+    dist = D.TransformedDistribution(
+        D.Normal(mean, log_std.exp()), [D.TanhTransform(), D.AffineTransform(actor.act_bias, actor.act_scale)]
+    )
     expected = dist.log_prob(actions.transpose(0, 1).clamp(-1 + 1e-6, 4 - 1e-6)).sum(-1).transpose(0, 1)
     assert torch.allclose(log_prob, expected, atol=2e-3)
     # evaluation acts with tanh of the mean, mapped into the box
@@ -147,8 +189,21 @@ def test_conservative_penalty_puts_data_actions_above_random_ones(tmp_path):
     gaps = {}
     for weight in (5.0, 0.0):  # the paper's min-Q weight, and plain SAC as the control
         run_dir = tmp_path / f"w{weight}"
-        cql.main(tiny(path, run_dir, epochs=1, steps_per_epoch=150, batch_size=64, cql_min_q_weight=weight,
-                      actor_hidden_dims=hidden, critic_hidden_dims=hidden, eval_episodes=1, final_eval_episodes=1, eval_envs=1))
+        cql.main(
+            tiny(
+                path,
+                run_dir,
+                epochs=1,
+                steps_per_epoch=150,
+                batch_size=64,
+                cql_min_q_weight=weight,
+                actor_hidden_dims=hidden,
+                critic_hidden_dims=hidden,
+                eval_episodes=1,
+                final_eval_episodes=1,
+                eval_envs=1,
+            )
+        )
         gaps[weight] = q_gap_data_vs_random(run_dir, arrays, hidden)
     # returns are 1 at most, so a gap of 0.5 is half the whole value range
     assert gaps[5.0] > 0.5, gaps
@@ -167,17 +222,41 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
 
 
 def test_resume_after_kill_equals_uninterrupted(d4rl_file, tmp_path):
-    common_args = ["--dataset", str(d4rl_file), "--device", "cpu", "--epochs", "5", "--steps-per-epoch", "30",
-                   "--batch-size", "32", "--actor-hidden-dims", "32", "32", "--critic-hidden-dims", "32", "32",
-                   "--eval-every", "1", "--eval-episodes", "2", "--final-eval-episodes", "2", "--eval-envs", "2"]
+    common_args = [
+        "--dataset",
+        str(d4rl_file),
+        "--device",
+        "cpu",
+        "--epochs",
+        "5",
+        "--steps-per-epoch",
+        "30",
+        "--batch-size",
+        "32",
+        "--actor-hidden-dims",
+        "32",
+        "32",
+        "--critic-hidden-dims",
+        "32",
+        "32",
+        "--eval-every",
+        "1",
+        "--eval-episodes",
+        "2",
+        "--final-eval-episodes",
+        "2",
+        "--eval-envs",
+        "2",
+    ]
     script = [sys.executable, str(ROOT / "algos" / "cql.py")]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     # the uninterrupted run in this process (1 thread, as the subprocesses), the interrupted one as a user's
     cql.main(tyro.cli(cql.Args, args=common_args + ["--run-dir", str(tmp_path / "full")]))
 
     run = tmp_path / "killed"
-    proc = subprocess.Popen(script + common_args + ["--run-dir", str(run)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env=env)
+    proc = subprocess.Popen(
+        script + common_args + ["--run-dir", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env
+    )
     deadline = time.time() + 120
     while not ((run / "evals.csv").exists() and len(read_evals(run)) >= 2) and time.time() < deadline:
         time.sleep(0.02)
@@ -187,13 +266,17 @@ def test_resume_after_kill_equals_uninterrupted(d4rl_file, tmp_path):
     assert len(read_evals(run)) < 5
     before_kill = read_evals(run)
 
-    resumed = subprocess.run(script + common_args + ["--run-dir", str(run), "--resume"], capture_output=True, text=True, env=env)
+    resumed = subprocess.run(
+        script + common_args + ["--run-dir", str(run), "--resume"], capture_output=True, text=True, env=env
+    )
     assert resumed.returncode == 0, resumed.stderr
     # it continued, not restarted (a restart gives the same numbers: the runs are seeded): it names the
     # epoch it continued after, and the rows written before the kill keep their wall-clock times
     continued_after = int(re.search(r"resuming \S+ after epoch (\d+)", resumed.stdout).group(1))
     assert 1 <= continued_after <= len(before_kill)
-    assert [r["wall_s"] for r in read_evals(run)[:continued_after]] == [r["wall_s"] for r in before_kill[:continued_after]]
+    assert [r["wall_s"] for r in read_evals(run)[:continued_after]] == [
+        r["wall_s"] for r in before_kill[:continued_after]
+    ]
     assert numbers(read_evals(run)) == numbers(read_evals(tmp_path / "full"))
     full, again = (torch.load(d / "checkpoint.pt", weights_only=False)["agent"] for d in (tmp_path / "full", run))
     assert all(torch.equal(full["critic"][k], again["critic"][k]) for k in full["critic"])
@@ -210,8 +293,17 @@ def test_nan_loss_stops_with_the_step_and_keeps_last_checkpoint(tmp_path):
     arrays["rewards"][[1234, 1789]] = 3e38  # two trajectories whose sparse return is finite, its squared TD error not
     path = write_d4rl(tmp_path / "hopper_overflow.hdf5", **arrays)
     with pytest.raises(SystemExit) as exit_info:
-        cql.main(tiny(path, tmp_path / "run", epochs=300, steps_per_epoch=1, eval_episodes=1, final_eval_episodes=1,
-                      eval_envs=1))
+        cql.main(
+            tiny(
+                path,
+                tmp_path / "run",
+                epochs=300,
+                steps_per_epoch=1,
+                eval_episodes=1,
+                final_eval_episodes=1,
+                eval_envs=1,
+            )
+        )
     message = str(exit_info.value)
     assert "loss became inf (qf1_loss) at gradient step" in message and "last good checkpoint" in message
     bad_step = int(message.split("gradient step ")[1].split(";")[0])
@@ -222,8 +314,11 @@ def test_nan_loss_stops_with_the_step_and_keeps_last_checkpoint(tmp_path):
 
 
 def test_script_bad_input_is_one_line(tmp_path):
-    result = subprocess.run([sys.executable, str(ROOT / "algos" / "cql.py"), "--dataset", "nope",
-                             "--run-dir", str(tmp_path / "run")], capture_output=True, text=True)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "algos" / "cql.py"), "--dataset", "nope", "--run-dir", str(tmp_path / "run")],
+        capture_output=True,
+        text=True,
+    )
     assert result.returncode == 1
     assert result.stderr.strip().count("\n") == 0 and result.stderr.startswith("error: ")
     assert "unknown dataset 'nope'" in result.stderr

@@ -34,21 +34,44 @@ def make_model(obs_dim=11, act_dim=3, seed=0, **kwargs):
     torch.manual_seed(seed)
     config = dict(embed_dim=32, num_layers=2, num_heads=2, dropout=0.1, max_ep_len=1000, last_timestep=999) | kwargs
     return dt.DecisionTransformer(
-        obs_dim, act_dim, config["embed_dim"], config["num_layers"], config["num_heads"], config["dropout"],
-        config["max_ep_len"], config["last_timestep"], np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim),
+        obs_dim,
+        act_dim,
+        config["embed_dim"],
+        config["num_layers"],
+        config["num_heads"],
+        config["dropout"],
+        config["max_ep_len"],
+        config["last_timestep"],
+        np.zeros(obs_dim),
+        np.ones(obs_dim),
+        -np.ones(act_dim),
+        np.ones(act_dim),
         config.get("condition_on_return", True),
     )
 
 
 def random_inputs(B=3, T=6, obs_dim=11, act_dim=3, seed=1):
     g = torch.Generator().manual_seed(seed)
-    return [torch.randn(B, T, 1, generator=g), torch.randn(B, T, obs_dim, generator=g),
-            torch.rand(B, T, act_dim, generator=g) * 2 - 1, torch.randint(0, 1000, (B, T), generator=g)]
+    return [
+        torch.randn(B, T, 1, generator=g),
+        torch.randn(B, T, obs_dim, generator=g),
+        torch.rand(B, T, act_dim, generator=g) * 2 - 1,
+        torch.randint(0, 1000, (B, T), generator=g),
+    ]
 
 
 def tiny_args(module, dataset, run_dir, **kwargs):
-    base = dict(dataset=str(dataset), epochs=2, steps_per_epoch=3, batch_size=8, eval_episodes=2,
-                final_eval_episodes=2, eval_envs=2, run_dir=str(run_dir), device="cpu")
+    base = dict(
+        dataset=str(dataset),
+        epochs=2,
+        steps_per_epoch=3,
+        batch_size=8,
+        eval_episodes=2,
+        final_eval_episodes=2,
+        eval_envs=2,
+        run_dir=str(run_dir),
+        device="cpu",
+    )
     return module.Args(**(base | kwargs))
 
 
@@ -74,10 +97,14 @@ def test_future_tokens_do_not_change_earlier_predictions(t0):
         before = model(*inputs)
         changed = [x.clone() for x in inputs]
         for x in changed:  # every token from timestep t0 on
-            x[:, t0:] = torch.randint(1, 999, x[:, t0:].shape) if x.dtype == torch.long else torch.randn_like(x[:, t0:]) * 5
+            x[:, t0:] = (
+                torch.randint(1, 999, x[:, t0:].shape) if x.dtype == torch.long else torch.randn_like(x[:, t0:]) * 5
+            )
         after = model(*changed)
         only_action = [x.clone() for x in inputs]
-        only_action[2][:, t0] = -only_action[2][:, t0]  # a_t0 comes after s_t0: it cannot change the action predicted at t0
+        only_action[2][:, t0] = -only_action[2][
+            :, t0
+        ]  # a_t0 comes after s_t0: it cannot change the action predicted at t0
         after_action = model(*only_action)
     torch.testing.assert_close(after[:, :t0], before[:, :t0], rtol=0, atol=1e-6)
     torch.testing.assert_close(after_action[:, : t0 + 1], before[:, : t0 + 1], rtol=0, atol=1e-6)
@@ -160,7 +187,9 @@ def test_returns_to_go_of_sparse_robomimic_are_success(robomimic_file):
 
 
 def test_returns_to_go_count_down_with_dense_rewards():
-    data = SimpleNamespace(rewards=np.array([1.0, 2, 3, 10, 20]), traj_starts=np.array([0, 3]), traj_lengths=np.array([3, 2]))
+    data = SimpleNamespace(
+        rewards=np.array([1.0, 2, 3, 10, 20]), traj_starts=np.array([0, 3]), traj_lengths=np.array([3, 2])
+    )
     np.testing.assert_allclose(dt.returns_to_go(data), [6, 5, 3, 30, 20])
 
 
@@ -206,8 +235,9 @@ def test_batched_evaluation_acts_as_one_env_at_a_time(d4rl_file):
     played = {}
     for num_envs in (3, 1):  # 3 episodes in one round of 3 envs, or in 3 rounds of 1 env
         envs = common.BatchedEnvs([RecordActions(data.make_env()) for _ in range(num_envs)])
-        returns, _ = dt.evaluate(model, envs, data, 3, seed=7, target_return=3600, rtg_scale=1000, context_len=5,
-                                 device=torch.device("cpu"))
+        returns, _ = dt.evaluate(
+            model, envs, data, 3, seed=7, target_return=3600, rtg_scale=1000, context_len=5, device=torch.device("cpu")
+        )
         played[num_envs] = returns, [episode for env in envs.envs for episode in env.episodes]
     (returns_batched, batched), (returns_alone, alone) = played[3], played[1]
     assert [len(a) for a in batched] == [len(a) for a in alone] and min(len(a) for a in batched) > 5
@@ -231,7 +261,13 @@ class ScriptedEnv(gym.Env):
 
     def step(self, action):
         self.t += 1
-        return np.full(1, self.t, np.float32), float(self.t == 2), self.t >= self.length, False, {"success": self.t == 2}
+        return (
+            np.full(1, self.t, np.float32),
+            float(self.t == 2),
+            self.t >= self.length,
+            False,
+            {"success": self.t == 2},
+        )
 
 
 class RecordInputs(torch.nn.Module):
@@ -249,7 +285,9 @@ def test_evaluation_windows_and_target_return(benchmark, reward):
     data = SimpleNamespace(benchmark=benchmark, reward=reward, obs_dim=1, act_dim=1, score=lambda r, s: np.asarray(r))
     envs = common.BatchedEnvs([ScriptedEnv(4), ScriptedEnv(5)])
     model = RecordInputs()
-    returns, _ = dt.evaluate(model, envs, data, 2, 0, target_return=3.0, rtg_scale=2.0, context_len=3, device=torch.device("cpu"))
+    returns, _ = dt.evaluate(
+        model, envs, data, 2, 0, target_return=3.0, rtg_scale=2.0, context_len=3, device=torch.device("cpu")
+    )
     np.testing.assert_array_equal(returns, [1, 1])
     assert [len(s[2][0]) for s in model.seen] == [1, 2, 3, 3, 3]  # the last min(t + 1, K) steps
     assert [len(s[2]) for s in model.seen] == [2, 2, 2, 2, 1]  # a finished env is not computed
@@ -265,8 +303,20 @@ def test_evaluation_windows_and_target_return(benchmark, reward):
 # End to end
 # ---------------------------------------------------------------------------------------------
 
-SUMMARY_KEYS = {"best_score", "final_score", "final_return_mean", "params", "train_seconds", "eval_seconds",
-                "grad_steps_per_s", "num_trajectories", "num_transitions", "precision", "context_len", "target_return"}
+SUMMARY_KEYS = {
+    "best_score",
+    "final_score",
+    "final_return_mean",
+    "params",
+    "train_seconds",
+    "eval_seconds",
+    "grad_steps_per_s",
+    "num_trajectories",
+    "num_transitions",
+    "precision",
+    "context_len",
+    "target_return",
+}
 
 
 def check_run(run_dir, summary):
@@ -310,12 +360,25 @@ def test_tiny_run_robomimic(module, robomimic_file, tmp_path):
 def test_timesteps_past_the_longest_trajectory_act_as_its_last(module, robomimic_file, tmp_path):
     """The demos have 15 steps and evaluation runs to 400: from timestep 14 on the action is the one
     of timestep 14, never one read from an embedding row that training did not reach."""
-    module.main(tiny_args(module, robomimic_file, tmp_path / "run", eval_episodes=1, final_eval_episodes=1, eval_envs=1))
+    module.main(
+        tiny_args(module, robomimic_file, tmp_path / "run", eval_episodes=1, final_eval_episodes=1, eval_envs=1)
+    )
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["last_timestep"] == 14
     model = module.DecisionTransformer(
-        19, 7, config["embed_dim"], config["num_layers"], config["num_heads"], 0.0, config["max_ep_len"], 0,
-        np.zeros(19), np.ones(19), -np.ones(7), np.ones(7))
+        19,
+        7,
+        config["embed_dim"],
+        config["num_layers"],
+        config["num_heads"],
+        0.0,
+        config["max_ep_len"],
+        0,
+        np.zeros(19),
+        np.ones(19),
+        -np.ones(7),
+        np.ones(7),
+    )
     model.load_state_dict(weights(tmp_path / "run"))
     model.eval()
     assert model.last_timestep.item() == 14  # restored from the checkpoint
@@ -339,8 +402,9 @@ def test_bf16_and_several_targets(d4rl_file, tmp_path):
 
 
 def short_run(module, d4rl_file, run_dir):
-    return tiny_args(module, d4rl_file, run_dir, epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1,
-                     final_eval_episodes=1)
+    return tiny_args(
+        module, d4rl_file, run_dir, epochs=3, steps_per_epoch=2, eval_every=1, eval_episodes=1, final_eval_episodes=1
+    )
 
 
 @pytest.fixture(scope="module")
@@ -404,14 +468,20 @@ def test_nan_loss_exits_naming_the_step(d4rl_file, tmp_path, monkeypatch):
         return action_loss(*args) * (float("nan") if len(calls) == 5 else 1.0)
 
     monkeypatch.setattr(dt, "action_loss", nan_at_step_5)
-    with pytest.raises(SystemExit, match="loss became nan at gradient step 5; the last good checkpoint is .*checkpoint.pt"):
+    with pytest.raises(
+        SystemExit, match="loss became nan at gradient step 5; the last good checkpoint is .*checkpoint.pt"
+    ):
         dt.main(tiny_args(dt, d4rl_file, tmp_path / "run"))  # 3 steps per epoch: step 5 is in epoch 2
     assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["epoch"] == 1  # epoch 1's, before the NaN
 
 
 def test_dataset_error_is_one_line(tmp_path):
-    result = subprocess.run([sys.executable, str(ROOT / "algos" / "dt.py"), "--dataset", str(tmp_path / "missing.hdf5")],
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "algos" / "dt.py"), "--dataset", str(tmp_path / "missing.hdf5")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 1
     assert result.stderr.strip().splitlines()[-1] == f"error: no such file: {tmp_path / 'missing.hdf5'}"
     assert "Traceback" not in result.stderr

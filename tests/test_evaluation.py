@@ -38,7 +38,9 @@ def test_batched_evaluation_is_the_episodes_seeded_seed_plus_i(module, d4rl_file
     actor = make_policy(module, data)
     alone = [one_episode(module, actor, data, 7 + i) for i in range(5)]
     for num_envs in (1, 3, 5):  # 3: a first round of 3 and a second of 2 (only the first 5 started count)
-        returns, scores = module.evaluate(actor, data.make_envs(num_envs, 0), data, 5, seed=7, device=torch.device("cpu"))
+        returns, scores = module.evaluate(
+            actor, data.make_envs(num_envs, 0), data, 5, seed=7, device=torch.device("cpu")
+        )
         assert len(returns) == 5
         np.testing.assert_allclose(returns, alone, rtol=1e-5)
         np.testing.assert_allclose(scores, common.normalized_score(data.env_id, returns))

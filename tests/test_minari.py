@@ -43,15 +43,23 @@ def minari_root(tmp_path_factory):
         while not done:
             action = (0.3 * rng.uniform(-1, 1, 3)).astype(np.float32)
             obs, reward, terminated, truncated, _ = env.step(action)
-            for key, value in zip(("observations", "actions", "rewards", "terminations", "truncations"),
-                                  (obs, action, reward, terminated, truncated)):
+            for key, value in zip(
+                ("observations", "actions", "rewards", "terminations", "truncations"),
+                (obs, action, reward, terminated, truncated),
+            ):
                 ep[key].append(value)
             done = terminated or truncated
         episodes.append({k: np.array(v) for k, v in ep.items()})
     minari.create_dataset_from_buffers(
-        DATASET_ID, [EpisodeBuffer(id=i, **ep) for i, ep in enumerate(episodes)], env="Hopper-v5",
-        eval_env=gym.make("Hopper-v5", max_episode_steps=100).spec, algorithm_name="random",
-        ref_min_score=REF_MIN, ref_max_score=REF_MAX, data_format="hdf5")
+        DATASET_ID,
+        [EpisodeBuffer(id=i, **ep) for i, ep in enumerate(episodes)],
+        env="Hopper-v5",
+        eval_env=gym.make("Hopper-v5", max_episode_steps=100).spec,
+        algorithm_name="random",
+        ref_min_score=REF_MIN,
+        ref_max_score=REF_MAX,
+        data_format="hdf5",
+    )
     yield root, episodes
     if old is None:
         del os.environ["MINARI_DATASETS_PATH"]
@@ -77,7 +85,8 @@ def test_episodes_become_trajectories_sparsified_and_scored_by_the_reference_sco
     dense = common.load_dataset(DATASET_ID, reward="dense")
     np.testing.assert_allclose(dense.rewards, np.concatenate([ep["rewards"] for ep in episodes]))
     assert data.score(np.array([REF_MIN, REF_MAX, 1000.0]), None) == pytest.approx(
-        [0.0, 100.0, 100 * (1000 - REF_MIN) / (REF_MAX - REF_MIN)])
+        [0.0, 100.0, 100 * (1000 - REF_MIN) / (REF_MAX - REF_MIN)]
+    )
     assert data.score_name == "Minari normalized score x100"
     env = data.make_env()
     assert env.spec.id == "Hopper-v5" and env.spec.max_episode_steps == 100  # the dataset's eval env
@@ -107,18 +116,34 @@ def test_the_report_lists_minari_datasets_in_their_own_table(minari_root, tmp_pa
     for seed in (0, 1):
         args = tiny(bc, DATASET_ID, f"runs/bc_{seed}", epochs=1, seed=seed)
         bc.main(args)
-    md = report.main(report.Args(runs=str(tmp_path / "runs"), out=str(tmp_path / "out"), bootstrap_reps=100,
-                                 curves=False, expected_seeds=2))
+    md = report.main(
+        report.Args(
+            runs=str(tmp_path / "runs"), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False, expected_seeds=2
+        )
+    )
     assert "## Minari datasets (Minari normalized score x100) — final evaluation" in md
     assert "| `test_hopper_random-v0` |" in md and "Table 1" not in md
 
 
 def test_a_missing_minari_dataset_without_network_is_one_line(minari_root, tmp_path):
-    result = subprocess.run([sys.executable, str(ROOT / "algos" / "bc.py"), "--dataset", "test/hopper/missing-v0",
-                             "--run-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=300,
-                            env={**os.environ, "MINARI_DATASETS_PATH": str(minari_root[0])})
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "algos" / "bc.py"),
+            "--dataset",
+            "test/hopper/missing-v0",
+            "--run-dir",
+            str(tmp_path / "run"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "MINARI_DATASETS_PATH": str(minari_root[0])},
+    )
     assert result.returncode == 1
-    lines = [line for line in result.stderr.splitlines() if line.strip() and "Warning" not in line and "warn(" not in line]
+    lines = [
+        line for line in result.stderr.splitlines() if line.strip() and "Warning" not in line and "warn(" not in line
+    ]
     assert lines == [lines[-1]] and lines[-1].startswith("error: Minari dataset test/hopper/missing-v0 is not in")
     assert "`minari download test/hopper/missing-v0`" in lines[-1]
     assert not (tmp_path / "run").exists()

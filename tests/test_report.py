@@ -33,8 +33,15 @@ def make_run(root, algo, dataset, seed, final, best=None, finished=True, dataset
     run = root / (folder or f"{algo}__{dataset}__s{seed}")
     run.mkdir(parents=True)
     best = final if best is None else best
-    config = {"algo": algo, "dataset": dataset_arg or dataset, "seed": seed, "epochs": 2, "steps_per_epoch": 1000,
-              "env": None, "params": PARAMS[algo]}
+    config = {
+        "algo": algo,
+        "dataset": dataset_arg or dataset,
+        "seed": seed,
+        "epochs": 2,
+        "steps_per_epoch": 1000,
+        "env": None,
+        "params": PARAMS[algo],
+    }
     (run / "config.json").write_text(json.dumps(config))
     rows = [(1, 1000, 10.0 + seed, best), (2, 2000, 20.0 + seed, final)] if finished else [(1, 1000, 10.0, best)]
     with open(run / "evals.csv", "w", newline="") as f:
@@ -45,9 +52,17 @@ def make_run(root, algo, dataset, seed, final, best=None, finished=True, dataset
     (run / "checkpoint.pt").write_bytes(b"")
     if finished:
         train_s = 2000 / STEPS_PER_S[algo]
-        summary = {"algo": algo, "dataset": dataset, "seed": seed, "best_score": best, "final_score": final,
-                   "params": PARAMS[algo], "train_seconds": train_s, "eval_seconds": 1.0,
-                   "grad_steps_per_s": STEPS_PER_S[algo]}
+        summary = {
+            "algo": algo,
+            "dataset": dataset,
+            "seed": seed,
+            "best_score": best,
+            "final_score": final,
+            "params": PARAMS[algo],
+            "train_seconds": train_s,
+            "eval_seconds": 1.0,
+            "grad_steps_per_s": STEPS_PER_S[algo],
+        }
         (run / "summary.json").write_text(json.dumps(summary))
     return run
 
@@ -75,8 +90,15 @@ def sweep(tmp_path_factory):
         local = dataset in ("hopper_medium_replay", "lift_mg_like", "mystery_set", "hopper_medium")
         for seed, final in enumerate(finals):
             best = 70.0 if (algo, dataset) == ("bc", "hopper-medium") else final
-            make_run(root, algo, dataset, seed, float(final), float(best),
-                     dataset_arg=f"/data/{dataset}.hdf5" if local else None)
+            make_run(
+                root,
+                algo,
+                dataset,
+                seed,
+                float(final),
+                float(best),
+                dataset_arg=f"/data/{dataset}.hdf5" if local else None,
+            )
     # an unfinished run (no summary.json): counted, never averaged in; its folder name says nothing
     make_run(root, "fbc", "walker2d-medium", 3, final=0.0, best=999.0, finished=False, folder="interrupted")
     out = tmp_path_factory.mktemp("results")
@@ -106,10 +128,15 @@ OTHER_FINAL = "Other datasets (the score each script logs) — final"
 
 def test_every_dataset_cell_is_mean_and_population_std(sweep):
     _, _, text, cells = sweep
-    labels = {"hopper-medium": ("d4rl", "Hopper - Medium"), "walker2d-medium": ("d4rl", "Walker - Medium"),
-              "hopper_medium_replay": ("d4rl", "Hopper - Medium Replay"), "lift_mg_like": ("robomimic", "Lift"),
-              "can-mg": ("robomimic", "Can"), "mystery_set": ("other", "mystery_set"),
-              "hopper_medium": ("other", "hopper_medium")}
+    labels = {
+        "hopper-medium": ("d4rl", "Hopper - Medium"),
+        "walker2d-medium": ("d4rl", "Walker - Medium"),
+        "hopper_medium_replay": ("d4rl", "Hopper - Medium Replay"),
+        "lift_mg_like": ("robomimic", "Lift"),
+        "can-mg": ("robomimic", "Can"),
+        "mystery_set": ("other", "mystery_set"),
+        "hopper_medium": ("other", "hopper_medium"),
+    }
     for (algo, dataset), finals in SWEEP.items():
         table, label = labels[dataset]
         cell = cells[(table, "final", label, algo)]
@@ -130,13 +157,20 @@ def test_group_and_total_averages(sweep):
     # Medium: BC (64 ± 2.83, 40 ± 0) -> 52 ± 1.41; FBC (60 ± 7.07, 80 ± 8.16) -> 70 ± 7.62; over 2 of 3 sets
     assert md_row(text, T1_FINAL, "Medium Average") == ["52.00 ± 1.41 (2/3 sets)", "—", "**70.00 ± 7.62** (2/3 sets)"]
     assert float(cells[("d4rl", "final", "Medium Average", "fbc")]["std"]) == pytest.approx(
-        (math.sqrt(50) + math.sqrt(200 / 3)) / 2)
+        (math.sqrt(50) + math.sqrt(200 / 3)) / 2
+    )
     assert md_row(text, T1_FINAL, "Medium-Replay Average") == [
-        "30.00 ± 14.14 (1/3 sets)", "**94.00 ± 0.00** (1/3 sets)", "**94.00 ± 2.83** (1/3 sets)"]
+        "30.00 ± 14.14 (1/3 sets)",
+        "**94.00 ± 0.00** (1/3 sets)",
+        "**94.00 ± 2.83** (1/3 sets)",
+    ]
     # Total over the datasets each method has: BC (64+40+30)/3, std (2.83+0+14.14)/3; FBC (60+80+94)/3;
     # DT's 94 covers 1 of 9 sets, so it is not compared with the 3-set averages for bold
     assert md_row(text, T1_FINAL, "Total Average") == [
-        "44.67 ± 5.66 (3/9 sets)", "94.00 ± 0.00 (1/9 sets)", "**78.00 ± 6.02** (3/9 sets)"]
+        "44.67 ± 5.66 (3/9 sets)",
+        "94.00 ± 0.00 (1/9 sets)",
+        "**78.00 ± 6.02** (3/9 sets)",
+    ]
     total = cells[("d4rl", "final", "Total Average", "bc")]
     assert float(total["mean"]) == pytest.approx(134 / 3)
     assert float(total["std"]) == pytest.approx((math.sqrt(8) + 0 + math.sqrt(200)) / 3)
@@ -195,19 +229,22 @@ def test_learning_curves_are_written_with_a_95_percent_band(sweep):
     assert half[1] == pytest.approx(1.96 * np.std([90, 92, 94, 96, 98], ddof=1) / math.sqrt(5))
 
 
-@pytest.mark.parametrize("name, place", [
-    ("hopper-medium-replay", ("d4rl", ("hopper", "medium-replay"))),
-    ("hopper_medium_replay", ("d4rl", ("hopper", "medium-replay"))),
-    ("hopper_medium_expert", ("d4rl", ("hopper", "medium-expert"))),
-    ("Walker_Medium-v2", ("d4rl", ("walker2d", "medium"))),
-    ("halfcheetah_medium_replay_v2", ("d4rl", ("halfcheetah", "medium-replay"))),
-    ("lift_mg_like", ("robomimic", "lift")),
-    ("can_mg_like", ("robomimic", "can")),
-    ("can-mg", ("robomimic", "can")),
-    ("lift_ph", None),
-    ("hopper_tiny", None),
-    ("mystery", None),
-])
+@pytest.mark.parametrize(
+    "name, place",
+    [
+        ("hopper-medium-replay", ("d4rl", ("hopper", "medium-replay"))),
+        ("hopper_medium_replay", ("d4rl", ("hopper", "medium-replay"))),
+        ("hopper_medium_expert", ("d4rl", ("hopper", "medium-expert"))),
+        ("Walker_Medium-v2", ("d4rl", ("walker2d", "medium"))),
+        ("halfcheetah_medium_replay_v2", ("d4rl", ("halfcheetah", "medium-replay"))),
+        ("lift_mg_like", ("robomimic", "lift")),
+        ("can_mg_like", ("robomimic", "can")),
+        ("can-mg", ("robomimic", "can")),
+        ("lift_ph", None),
+        ("hopper_tiny", None),
+        ("mystery", None),
+    ],
+)
 def test_dataset_names_map_to_table_rows(name, place):
     assert report.classify(name) == place
 
@@ -223,8 +260,15 @@ def test_report_runs_with_no_runs_and_with_forced_empty_columns(tmp_path):
     runs = tmp_path / "runs"
     for seed, final in enumerate([10, 20]):
         make_run(runs, "fbc", "hopper-medium", seed, float(final))
-    text = report.main(report.Args(runs=str(runs), out=str(tmp_path / "r1"), expected_seeds=2, bootstrap_reps=200,
-                                   algos=("bc", "cql", "dt", "fbc", "fdt")))
+    text = report.main(
+        report.Args(
+            runs=str(runs),
+            out=str(tmp_path / "r1"),
+            expected_seeds=2,
+            bootstrap_reps=200,
+            algos=("bc", "cql", "dt", "fbc", "fdt"),
+        )
+    )
     assert md_row(text, T1_FINAL, "Hopper - Medium") == ["—", "—", "—", "**15.00 ± 5.00**", "—"]
     assert "Table 2" not in text  # no robomimic runs: no robomimic table
 
@@ -232,8 +276,22 @@ def test_report_runs_with_no_runs_and_with_forced_empty_columns(tmp_path):
 def test_cli_writes_the_results_folder(sweep, tmp_path):
     root = sweep[0]
     out = tmp_path / "cli"
-    proc = subprocess.run([sys.executable, str(ROOT / "report.py"), "--runs", str(root), "--out", str(out), "--no-curves",
-                           "--bootstrap-reps", "200"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "report.py"),
+            "--runs",
+            str(root),
+            "--out",
+            str(out),
+            "--no-curves",
+            "--bootstrap-reps",
+            "200",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "## Table 1" in proc.stdout and "## Aggregate statistics" in proc.stdout
     assert {p.name for p in out.iterdir()} == {"report.md", "tables.csv", "cost.csv", "aggregates"}

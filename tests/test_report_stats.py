@@ -1,8 +1,8 @@
 """report.py's aggregate statistics (rliable) on hand-made run folders with known score distributions.
 
-    hopper-medium    FBC 90 92 94 96 150   DT 10 20 30 40 50   BC = DT   FDT 60 62 64 66 68   CQL 30 (seed 0 only)
-    walker2d-medium  FBC 70 72 74 76 78    DT 20 22 24 26 28   BC = DT   (no FDT)
-    lift_mg_like     FBC 0.7 x5 (a constant)
+hopper-medium    FBC 90 92 94 96 150   DT 10 20 30 40 50   BC = DT   FDT 60 62 64 66 68   CQL 30 (seed 0 only)
+walker2d-medium  FBC 70 72 74 76 78    DT 20 22 24 26 28   BC = DT   (no FDT)
+lift_mg_like     FBC 0.7 x5 (a constant)
 """
 
 import json
@@ -32,8 +32,14 @@ REPS = 200
 def make_sweep(root):
     for (algo, dataset), finals in SWEEP.items():
         for seed, final in enumerate(finals):
-            make_run(root, algo, dataset, seed, float(final),
-                     dataset_arg="/data/lift_mg_like.hdf5" if dataset == "lift_mg_like" else None)
+            make_run(
+                root,
+                algo,
+                dataset,
+                seed,
+                float(final),
+                dataset_arg="/data/lift_mg_like.hdf5" if dataset == "lift_mg_like" else None,
+            )
     return root
 
 
@@ -78,9 +84,14 @@ def test_iqm_is_the_25_percent_trimmed_mean_of_the_pooled_runs(text):
 def test_probability_of_improvement_of_identical_and_disjoint_sets(text):
     md, _, _ = text
     rows, block = section(md, "sparsified D4RL", "Final evaluation")
-    assert rows["FBC vs DT"][0] == "2" and parse(rows["FBC vs DT"][1]) == (1.0, (1.0, 1.0))  # every FBC run > every DT run
+    assert rows["FBC vs DT"][0] == "2" and parse(rows["FBC vs DT"][1]) == (
+        1.0,
+        (1.0, 1.0),
+    )  # every FBC run > every DT run
     assert parse(rows["DT vs BC"][1])[0] == 0.5  # identical scores
-    assert "P(FBC > DT) = 1.00 [1.00, 1.00] on sparsified D4RL (final evaluation, 2 datasets): the CI lies above 0.5" in md
+    assert (
+        "P(FBC > DT) = 1.00 [1.00, 1.00] on sparsified D4RL (final evaluation, 2 datasets): the CI lies above 0.5" in md
+    )
     # FDT ran hopper-medium only: FBC vs FDT uses that one, and says which it left out
     assert rows["FBC vs FDT"][0] == "1"
     assert "FBC vs FDT leaves out `walker2d-medium` (run by one of them only)" in block
@@ -120,13 +131,18 @@ def test_pngs_are_written_and_the_same_seed_gives_the_same_report(text, tmp_path
     pngs = sorted((out / "aggregates").glob("*.png"))
     names = {p.name for p in pngs}
     for metric in ("final", "best"):
-        assert {f"d4rl_{metric}_intervals.png", f"d4rl_{metric}_improvement.png", f"d4rl_{metric}_profiles.png"} <= names
+        assert {
+            f"d4rl_{metric}_intervals.png",
+            f"d4rl_{metric}_improvement.png",
+            f"d4rl_{metric}_profiles.png",
+        } <= names
     assert {"d4rl_iqm_steps.png", "d4rl_iqm_wallclock.png"} <= names
     assert all(p.stat().st_size > 1000 for p in pngs)
     again = report.main(report.Args(runs=str(root), out=str(tmp_path / "again"), bootstrap_reps=REPS, curves=False))
     assert again.replace(str(tmp_path / "again"), "") == md.replace(str(out), "")
-    other_seed = report.main(report.Args(runs=str(root), out=str(tmp_path / "seed1"), bootstrap_reps=REPS,
-                                         bootstrap_seed=1, curves=False))
+    other_seed = report.main(
+        report.Args(runs=str(root), out=str(tmp_path / "seed1"), bootstrap_reps=REPS, bootstrap_seed=1, curves=False)
+    )
     assert other_seed.split("## Aggregate")[1] != md.split("## Aggregate")[1]  # the seed is used
 
 
@@ -149,7 +165,14 @@ def test_the_vectorized_statistics_equal_rliables():
 
 def make_setting_run(root, algo, dataset, seed, final, **setting):
     """A run of an ablation profile: its config.json says the setting (the folder name does not matter)."""
-    run = make_run(root, algo, dataset, seed, float(final), folder=f"{algo}_{dataset}_{seed}_{'_'.join(map(str, setting.values()))}")
+    run = make_run(
+        root,
+        algo,
+        dataset,
+        seed,
+        float(final),
+        folder=f"{algo}_{dataset}_{seed}_{'_'.join(map(str, setting.values()))}",
+    )
     config = json.loads((run / "config.json").read_text())
     (run / "config.json").write_text(json.dumps({**config, **setting}))
     return run
@@ -168,17 +191,23 @@ def test_ablation_runs_stay_out_of_the_paper_tables_and_get_their_sections(tmp_p
         for f, (fbc_score, dt_score) in ((0.1, (20.0, 30.0)), (0.5, (50.0, 45.0))):
             make_setting_run(root, "fbc", "hopper-medium", seed, fbc_score, data_fraction=f)
             make_setting_run(root, "dt", "hopper-medium", seed, dt_score, data_fraction=f)
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False,
-                                 expected_seeds=2))
+    md = report.main(
+        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False, expected_seeds=2)
+    )
     table1 = md.split("## Table 1: sparsified D4RL, normalized score — final evaluation")[1].split("##")[0]
     assert "| Hopper - Medium | 50.00 ± 0.00 | **60.00 ± 0.00** |" in table1  # DT, FBC: the paper's runs only
     assert "second run" not in md
     ablations = md.split("## Ablations")[1]
-    assert "DT − FBC (final score) is positive on 1 of 1 datasets with dense rewards, and on 0 of 1 with sparse ones." in ablations
+    assert (
+        "DT − FBC (final score) is positive on 1 of 1 datasets with dense rewards, and on 0 of 1 with sparse ones."
+        in ablations
+    )
     assert "Best top percent by final score per dataset; FBC: Hopper - Medium 50%." in ablations
     assert "DT K=20: +20.00 over 1 sparsified D4RL dataset" in ablations
-    assert ("FBC − DT (final score, mean over datasets) by data fraction: 10%: -10.00 over 1 sparsified D4RL dataset; "
-            "50%: +5.00") in ablations
+    assert (
+        "FBC − DT (final score, mean over datasets) by data fraction: 10%: -10.00 over 1 sparsified D4RL dataset; "
+        "50%: +5.00"
+    ) in ablations
     assert "| Hopper - Medium |" in ablations and "FBC top 1%" in ablations
 
 
@@ -201,18 +230,34 @@ def test_ablation_sections_have_the_paper_layout_plots_and_the_dense_aggregates(
     md = report.main(report.Args(runs=str(root), out=str(out), bootstrap_reps=200, expected_seeds=2))
     dense = md.split("### Dense vs sparse rewards")[1].split("###")[0]
     assert ("| Dataset | DT sparse | DT dense | FBC sparse | FBC dense | DT − FBC (sparse / dense) |") in dense
-    assert "| Hopper - Medium | 50.50 ± 0.50 (n=2) | 80.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 70.50 ± 0.50 (n=2) | -10.00 / +10.00 |" in dense
-    assert "| **Medium Average** | 55.50 (2/3 sets) | 85.50 (2/3 sets) | 65.50 (2/3 sets) | 75.50 (2/3 sets) | |" in dense
+    assert (
+        "| Hopper - Medium | 50.50 ± 0.50 (n=2) | 80.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 70.50 ± 0.50 (n=2) | -10.00 / +10.00 |"
+        in dense
+    )
+    assert (
+        "| **Medium Average** | 55.50 (2/3 sets) | 85.50 (2/3 sets) | 65.50 (2/3 sets) | 75.50 (2/3 sets) | |" in dense
+    )
     assert "| **Total Average** | 55.50 (2/9 sets) |" in dense  # Table 1's group and total rows
     assert "| sparse | 2 × 2 | 0.55 [0.55, 0.56] | 0.66 [0.65, 0.66] | 0.00 [0.00, 0.00] (2 datasets) |" in dense
     assert "| dense | 2 × 2 | 0.85 [0.85, 0.86] | 0.76 [0.75, 0.76] | 1.00 [1.00, 1.00] (2 datasets) |" in dense
     assert "positive on 2 of 2 datasets with dense rewards, and on 0 of 2 with sparse ones" in dense
     filt = md.split("### How much to filter (top percent)")[1].split("###")[0]
     assert "Walker" not in filt  # only the datasets the sweep ran on
-    labels = [line.split(" | ")[0].strip("| ") for line in filt.splitlines() if line.startswith("| ") and "---" not in line]
-    assert labels == ["Dataset", "Hopper - Medium", "**Medium Average**", "Hopper - Medium Replay",
-                      "**Medium-Replay Average**", "**Total Average**"]  # the paper's order, not the alphabet's
-    assert "| Hopper - Medium | 40.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 45.00 ± 0.00 (n=2) | 54.50 ± 0.50 (n=2) |" in filt
+    labels = [
+        line.split(" | ")[0].strip("| ") for line in filt.splitlines() if line.startswith("| ") and "---" not in line
+    ]
+    assert labels == [
+        "Dataset",
+        "Hopper - Medium",
+        "**Medium Average**",
+        "Hopper - Medium Replay",
+        "**Medium-Replay Average**",
+        "**Total Average**",
+    ]  # the paper's order, not the alphabet's
+    assert (
+        "| Hopper - Medium | 40.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 45.00 ± 0.00 (n=2) | 54.50 ± 0.50 (n=2) |"
+        in filt
+    )
     assert "![filter__hopper_medium](ablations/filter__hopper_medium.png)" in filt
     cond = md.split("### Return conditioning and context length")[1].split("###")[0]
     assert "| **Medium Average** | 35.00 (2/3 sets) | 55.50 (2/3 sets) |" in cond  # K = 5 against the paper's K = 20
@@ -232,7 +277,10 @@ def test_ablation_sentences_compare_settings_on_the_seeds_they_share(tmp_path):
     make_setting_run(root, "dt", "hopper-medium", 0, 70.0, reward="dense")
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
     assert "Best top percent by final score per dataset; FBC: Hopper - Medium 10%." in md
-    assert "| Hopper - Medium | 20.00 ± 0.00 (n=1) | 70.00 ± 0.00 (n=1) | 35.00 ± 25.00 (n=2) | 60.00 ± 0.00 (n=1) | +10.00 / +10.00 |" in md
+    assert (
+        "| Hopper - Medium | 20.00 ± 0.00 (n=1) | 70.00 ± 0.00 (n=1) | 35.00 ± 25.00 (n=2) | 60.00 ± 0.00 (n=1) | +10.00 / +10.00 |"
+        in md
+    )
 
 
 def test_ablation_rows_keep_each_dataset_apart(tmp_path):
@@ -288,8 +336,10 @@ def test_ablation_sentences_average_within_a_benchmark(tmp_path):
         make_run(root, "dt", dataset, 0, with_return)
         make_setting_run(root, "dt", dataset, 0, without, condition_on_return=False)
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
-    assert ("Return conditioning minus none (final score, mean over datasets): DT K=1: +0.40 over 1 robomimic (MG) "
-            "dataset; DT K=20: +20.00 over 1 sparsified D4RL dataset.") in md
+    assert (
+        "Return conditioning minus none (final score, mean over datasets): DT K=1: +0.40 over 1 robomimic (MG) "
+        "dataset; DT K=20: +20.00 over 1 sparsified D4RL dataset."
+    ) in md
 
 
 def test_no_ablation_section_without_ablation_runs(text):
@@ -314,8 +364,16 @@ def test_report_reads_the_real_output_of_every_script(d4rl_file, tmp_path):
             module.main(test_bc.tiny(module, d4rl_file, root / f"{module.__name__}_{seed}", seed=seed, epochs=1))
         cql.main(test_cql.tiny(d4rl_file, root / f"cql_{seed}", seed=seed, epochs=1))
         for module in (dt, fdt):
-            module.main(test_dt.tiny_args(module, d4rl_file, root / f"{module.__name__}_{seed}", seed=seed, epochs=1,
-                                          target_return=(3600.0, 1800.0)))
+            module.main(
+                test_dt.tiny_args(
+                    module,
+                    d4rl_file,
+                    root / f"{module.__name__}_{seed}",
+                    seed=seed,
+                    epochs=1,
+                    target_return=(3600.0, 1800.0),
+                )
+            )
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, expected_seeds=2))
     other = md.split("## Other datasets (the score each script logs) — final evaluation")[1].split("##")[0]
     row = next(line for line in other.splitlines() if line.startswith("| `hopper_tiny`"))
@@ -324,7 +382,10 @@ def test_report_reads_the_real_output_of_every_script(d4rl_file, tmp_path):
     cost = md.split("## Cost")[1].split("##")[0]
     assert all(f"| {a} | 2 |" in cost for a in ("BC", "CQL", "DT", "FBC", "FDT"))
     assert "10 finished and 0 unfinished runs" in md and "warning" not in md
-    assert sorted(p.name for p in (tmp_path / "out" / "curves").glob("*.png")) == ["hopper_tiny.png", "hopper_tiny_wallclock.png"]
+    assert sorted(p.name for p in (tmp_path / "out" / "curves").glob("*.png")) == [
+        "hopper_tiny.png",
+        "hopper_tiny_wallclock.png",
+    ]
 
 
 def set_config(run, **fields):
@@ -342,14 +403,22 @@ def test_unequal_budgets_get_a_budget_line_and_cost_only_marks(tmp_path):
     for seed in (0, 1):
         set_config(make_run(root, "fbc", "hopper-medium", seed, 60.0), batch_size=100)  # 2 x 1000 steps
         set_config(make_run(root, "bc", "hopper-medium", seed, 50.0), batch_size=100)
-        set_config(make_run(root, "dt", "hopper-medium", seed, 2.0), batch_size=512, context_len=20, epochs=2,
-                   steps_per_epoch=25)  # 50 steps: half FBC's samples, 1/40 of its steps
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False,
-                                 expected_seeds=2))
+        set_config(
+            make_run(root, "dt", "hopper-medium", seed, 2.0),
+            batch_size=512,
+            context_len=20,
+            epochs=2,
+            steps_per_epoch=25,
+        )  # 50 steps: half FBC's samples, 1/40 of its steps
+    md = report.main(
+        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False, expected_seeds=2)
+    )
     table = md.split("## Table 1: sparsified D4RL, normalized score — final evaluation")[1].split("\n## ")[0]
     assert "| Dataset | BC | DT (cost only) | FBC |" in table
-    assert ("BC 2,000 steps × batch 100 = 200,000 samples; DT 50 steps × batch 512 × K 20 = 512,000 samples; "
-            "FBC 2,000 steps × batch 100 = 200,000 samples") in table
+    assert (
+        "BC 2,000 steps × batch 100 = 200,000 samples; DT 50 steps × batch 512 × K 20 = 512,000 samples; "
+        "FBC 2,000 steps × batch 100 = 200,000 samples"
+    ) in table
     assert "But DT trained on a cost-only budget (under a tenth of the largest), so this compares budgets" in md
 
 
@@ -357,10 +426,16 @@ def test_unequal_budgets_within_ten_times_get_the_line_but_no_mark(tmp_path):
     root = tmp_path / "runs"
     for seed in (0, 1):  # the quick profile's: DT 3k steps x 64 x K 20, FBC 10k steps x 100 (a quarter of the samples)
         set_config(make_run(root, "fbc", "hopper-medium", seed, 60.0), batch_size=100, epochs=10)
-        set_config(make_run(root, "dt", "hopper-medium", seed, 50.0), batch_size=64, context_len=20, epochs=6,
-                   steps_per_epoch=500)
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False,
-                                 expected_seeds=2))
+        set_config(
+            make_run(root, "dt", "hopper-medium", seed, 50.0),
+            batch_size=64,
+            context_len=20,
+            epochs=6,
+            steps_per_epoch=500,
+        )
+    md = report.main(
+        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False, expected_seeds=2)
+    )
     assert "DT 3,000 steps × batch 64 × K 20 = 3,840,000 samples" in md and "(cost only)" not in md
 
 
@@ -381,5 +456,7 @@ def test_the_equal_training_time_sentence_matches_a_hand_computation(tmp_path):
         make_run(root, "fbc", "hopper-medium", seed, 70.0, best=60.0)
         set_summary(make_run(root, "dt", "hopper-medium", seed, 90.0, best=(40.0, 80.0)[seed]), train_seconds=12.0)
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
-    assert ("- Hopper - Medium: within 7 s of training (FBC's total, the shortest), the best score reached: "
-            "DT 60.00, FBC 70.00 (mean over seeds).") in md
+    assert (
+        "- Hopper - Medium: within 7 s of training (FBC's total, the shortest), the best score reached: "
+        "DT 60.00, FBC 70.00 (mean over seeds)."
+    ) in md

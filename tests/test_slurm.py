@@ -21,8 +21,22 @@ from fixtures import numbers, read_evals
 from test_benchmark import ROOT, bench
 
 # Long enough to be caught mid-run (a checkpoint every epoch), short enough for CI
-BUDGET = ["--epochs", "6", "--steps-per-epoch", "150", "--eval-every", "1", "--eval-episodes", "1",
-          "--final-eval-episodes", "1", "--eval-envs", "1", "--device", "cpu"]
+BUDGET = [
+    "--epochs",
+    "6",
+    "--steps-per-epoch",
+    "150",
+    "--eval-every",
+    "1",
+    "--eval-episodes",
+    "1",
+    "--final-eval-episodes",
+    "1",
+    "--eval-envs",
+    "1",
+    "--device",
+    "cpu",
+]
 SMALL_TASKS = "--cpus-per-task=1 --mem=1G --time=00:10:00"
 
 
@@ -31,7 +45,7 @@ def slurm_dry_run(tmp_path, env):
     proc = bench("--launcher", "slurm", "--dry-run", "--", *BUDGET, cwd=tmp_path, env=env)
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.splitlines()
-    script = "\n".join(lines[lines.index("#!/usr/bin/env bash"):-1]) + "\n"
+    script = "\n".join(lines[lines.index("#!/usr/bin/env bash") : -1]) + "\n"
     path = tmp_path / "sweep.sbatch"
     path.write_text(script)
     return path, proc.stdout
@@ -48,8 +62,14 @@ def test_batch_script_task_k_runs_the_kth_command_of_the_local_launcher(tmp_path
     assert len(local_cmds) == 4
 
     # what SLURM does for task 2: run the script with its index, outside any cluster
-    task = subprocess.run(["bash", str(script)], env={**os.environ, "SLURM_ARRAY_TASK_ID": "2"}, cwd=tmp_path,
-                          capture_output=True, text=True, timeout=300)
+    task = subprocess.run(
+        ["bash", str(script)],
+        env={**os.environ, "SLURM_ARRAY_TASK_ID": "2"},
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert task.returncode == 0, task.stdout + task.stderr
     run = Path(shlex.split(local_cmds[2])[shlex.split(local_cmds[2]).index("--run-dir") + 1])
     assert run.name == "bc__hopper_tiny__s1" and (run / "summary.json").exists()
@@ -91,8 +111,12 @@ def slurm(tmp_path_factory):
         if os.geteuid() != 0 or not shutil.which("apt-get"):
             pytest.skip("SLURM is not installed and this user cannot apt-get install slurm-wlm munge")
         subprocess.run(["apt-get", "update", "-qq"], check=True, capture_output=True)
-        subprocess.run(["apt-get", "install", "-y", "-qq", "slurm-wlm", "munge"], check=True, capture_output=True,
-                       env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"})
+        subprocess.run(
+            ["apt-get", "install", "-y", "-qq", "slurm-wlm", "munge"],
+            check=True,
+            capture_output=True,
+            env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"},
+        )
     if os.geteuid() != 0:
         pytest.skip("slurmd must run as root")
     home = tmp_path_factory.mktemp("slurm")
@@ -108,18 +132,38 @@ def slurm(tmp_path_factory):
     node = subprocess.run(["slurmd", "-C"], capture_output=True, text=True, check=True).stdout.splitlines()[0]
     host = socket.gethostname().split(".")[0]
     conf = home / "slurm.conf"
-    conf.write_text("\n".join([
-        "ClusterName=pytest", f"SlurmctldHost={host}(127.0.0.1)", "SlurmUser=root", "SlurmdUser=root",
-        "AuthType=auth/munge", f"StateSaveLocation={home}/state", f"SlurmdSpoolDir={home}/spool",
-        f"SlurmctldPidFile={home}/slurmctld.pid", f"SlurmdPidFile={home}/slurmd.pid",
-        f"SlurmctldLogFile={home}/slurmctld.log", f"SlurmdLogFile={home}/slurmd.log",
-        f"SlurmctldPort={free_port()}", f"SlurmdPort={free_port()}",
-        "ProctrackType=proctrack/linuxproc", "TaskPlugin=task/none", "MpiDefault=none",
-        "SelectType=select/cons_tres", "SelectTypeParameters=CR_CPU", "ReturnToService=2",
-        "JobAcctGatherType=jobacct_gather/none", "AccountingStorageType=accounting_storage/none",
-        "MinJobAge=300", "KillWait=10",
-        f"{node} NodeAddr=127.0.0.1 State=UNKNOWN",
-        "PartitionName=debug Nodes=ALL Default=YES MaxTime=INFINITE State=UP", ""]))
+    conf.write_text(
+        "\n".join(
+            [
+                "ClusterName=pytest",
+                f"SlurmctldHost={host}(127.0.0.1)",
+                "SlurmUser=root",
+                "SlurmdUser=root",
+                "AuthType=auth/munge",
+                f"StateSaveLocation={home}/state",
+                f"SlurmdSpoolDir={home}/spool",
+                f"SlurmctldPidFile={home}/slurmctld.pid",
+                f"SlurmdPidFile={home}/slurmd.pid",
+                f"SlurmctldLogFile={home}/slurmctld.log",
+                f"SlurmdLogFile={home}/slurmd.log",
+                f"SlurmctldPort={free_port()}",
+                f"SlurmdPort={free_port()}",
+                "ProctrackType=proctrack/linuxproc",
+                "TaskPlugin=task/none",
+                "MpiDefault=none",
+                "SelectType=select/cons_tres",
+                "SelectTypeParameters=CR_CPU",
+                "ReturnToService=2",
+                "JobAcctGatherType=jobacct_gather/none",
+                "AccountingStorageType=accounting_storage/none",
+                "MinJobAge=300",
+                "KillWait=10",
+                f"{node} NodeAddr=127.0.0.1 State=UNKNOWN",
+                "PartitionName=debug Nodes=ALL Default=YES MaxTime=INFINITE State=UP",
+                "",
+            ]
+        )
+    )
     env = {**os.environ, "SLURM_CONF": str(conf)}
     for daemon in ("slurmctld", "slurmd"):
         subprocess.run([daemon, "-f", str(conf)], check=True, env=env)
@@ -147,8 +191,13 @@ def slurm(tmp_path_factory):
 
 def squeue(slurm, *args):
     """(task id, state) of the jobs SLURM holds, array tasks one by one."""
-    out = subprocess.run(["squeue", "-h", "-r", "-o", "%i %T", *args], capture_output=True, text=True,
-                         env={**os.environ, **slurm}, check=True).stdout
+    out = subprocess.run(
+        ["squeue", "-h", "-r", "-o", "%i %T", *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **slurm},
+        check=True,
+    ).stdout
     return [tuple(line.split()) for line in out.splitlines()]
 
 
@@ -161,8 +210,12 @@ def send_usr1(slurm, task):
     """What SLURM sends a task's batch shell before its time limit (--signal=B:USR1@...). scancel
     delivers it, then keeps retrying while the task is in transition ("try again later") until the
     task ends; that wait is not ours, so it runs in the background and is stopped afterwards."""
-    return subprocess.Popen(["scancel", "--signal=USR1", "--batch", task], env={**os.environ, **slurm},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return subprocess.Popen(
+        ["scancel", "--signal=USR1", "--batch", task],
+        env={**os.environ, **slurm},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
 
 def stop_mid_run_and_start_again(slurm, run, stop):
@@ -183,8 +236,15 @@ def stop_mid_run_and_start_again(slurm, run, stop):
 
 def test_sweep_on_slurm_survives_requeues_and_submits_only_the_unfinished(tmp_path, d4rl_file, slurm):
     runs, results = tmp_path / "runs", tmp_path / "results"
-    env = {**slurm, "ALGOS": "bc fbc", "DATASETS": str(d4rl_file), "SEEDS": "0 1", "RUNS": str(runs),
-           "RESULTS": str(results), "SBATCH_ARGS": SMALL_TASKS}
+    env = {
+        **slurm,
+        "ALGOS": "bc fbc",
+        "DATASETS": str(d4rl_file),
+        "SEEDS": "0 1",
+        "RUNS": str(runs),
+        "RESULTS": str(results),
+        "SBATCH_ARGS": SMALL_TASKS,
+    }
     submit_start = time.perf_counter()
     proc = bench("--launcher", "slurm", "--", *BUDGET, cwd=tmp_path, env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -211,9 +271,23 @@ def test_sweep_on_slurm_survives_requeues_and_submits_only_the_unfinished(tmp_pa
         assert log.count("=== stopped") == 1 and "resuming" in log, log
         assert "--resume" in [line for line in log.splitlines() if line.startswith("=== 20")][1]
         reference = tmp_path / f"uninterrupted_{algo}"
-        subprocess.run([sys.executable, str(ROOT / "algos" / f"{algo}.py"), "--dataset", str(d4rl_file), "--seed", "0",
-                        "--run-dir", str(reference), *BUDGET], check=True, capture_output=True, timeout=300,
-                       env={**os.environ, "OMP_NUM_THREADS": "1"})  # the task's threads: 1 CPU per task
+        subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "algos" / f"{algo}.py"),
+                "--dataset",
+                str(d4rl_file),
+                "--seed",
+                "0",
+                "--run-dir",
+                str(reference),
+                *BUDGET,
+            ],
+            check=True,
+            capture_output=True,
+            timeout=300,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )  # the task's threads: 1 CPU per task
         assert numbers(read_evals(run)) == numbers(read_evals(reference))
     assert "=== requeued" in (usr1_run / "log.txt").read_text()
 
@@ -228,8 +302,15 @@ def test_a_run_that_fails_fails_once_and_the_report_job_lists_it(tmp_path, slurm
     bad = tmp_path / "hopper_broken.hdf5"
     bad.write_bytes(b"not an hdf5 file")
     runs = tmp_path / "runs"
-    env = {**slurm, "ALGOS": "bc", "DATASETS": str(bad), "SEEDS": "0", "RUNS": str(runs),
-           "RESULTS": str(tmp_path / "results"), "SBATCH_ARGS": SMALL_TASKS}
+    env = {
+        **slurm,
+        "ALGOS": "bc",
+        "DATASETS": str(bad),
+        "SEEDS": "0",
+        "RUNS": str(runs),
+        "RESULTS": str(tmp_path / "results"),
+        "SBATCH_ARGS": SMALL_TASKS,
+    }
     proc = bench("--launcher", "slurm", "--", *BUDGET, cwd=tmp_path, env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     report_out = Path(proc.stdout.split("its output in ")[1].split()[0])

@@ -45,7 +45,9 @@ def test_the_first_env_records_its_episode(benchmark, workers, d4rl_file, robomi
 
 
 def test_a_run_with_capture_video_writes_one_video_per_evaluation(d4rl_file, tmp_path):
-    bc.main(tiny(bc, d4rl_file, tmp_path / "run", capture_video=True, eval_episodes=1, final_eval_episodes=1, eval_envs=1))
+    bc.main(
+        tiny(bc, d4rl_file, tmp_path / "run", capture_video=True, eval_episodes=1, final_eval_episodes=1, eval_envs=1)
+    )
     assert sorted(p.name for p in (tmp_path / "run" / "videos").iterdir()) == ["10.mp4", "5.mp4"]
 
 
@@ -62,10 +64,24 @@ def test_a_renderer_that_cannot_start_is_one_line_before_training(d4rl_file, tmp
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    result = subprocess.run([sys.executable, str(root / "algos" / "bc.py"), "--dataset", str(d4rl_file), "--capture-video",
-                             "--run-dir", str(tmp_path / "run")], capture_output=True, text=True, timeout=300,
-                            env={**os.environ, "MUJOCO_GL": "osmesa"})  # no OSMesa library here
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(root / "algos" / "bc.py"),
+            "--dataset",
+            str(d4rl_file),
+            "--capture-video",
+            "--run-dir",
+            str(tmp_path / "run"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "MUJOCO_GL": "osmesa"},
+    )  # no OSMesa library here
     assert result.returncode == 1
-    assert result.stderr.strip().splitlines()[-1].startswith("error: --capture-video: Hopper-v4 cannot render offscreen")
+    assert (
+        result.stderr.strip().splitlines()[-1].startswith("error: --capture-video: Hopper-v4 cannot render offscreen")
+    )
     assert "MUJOCO_GL=egl" in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "run").exists()  # before anything is written

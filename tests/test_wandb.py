@@ -18,16 +18,39 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_offline_wandb_holds_the_logged_numbers_and_a_resumed_run_keeps_its_id(d4rl_file, tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, str(ROOT / "algos" / "bc.py"), "--dataset", str(d4rl_file), "--device", "cpu",
-           "--epochs", "4", "--steps-per-epoch", "300", "--eval-every", "1", "--eval-episodes", "1", "--final-eval-episodes", "1",
-           "--eval-envs", "1", "--track", "--run-dir", str(run)]
+    cmd = [
+        sys.executable,
+        str(ROOT / "algos" / "bc.py"),
+        "--dataset",
+        str(d4rl_file),
+        "--device",
+        "cpu",
+        "--epochs",
+        "4",
+        "--steps-per-epoch",
+        "300",
+        "--eval-every",
+        "1",
+        "--eval-episodes",
+        "1",
+        "--final-eval-episodes",
+        "1",
+        "--eval-envs",
+        "1",
+        "--track",
+        "--run-dir",
+        str(run),
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     try:
         deadline = time.time() + 120
         # after epoch 1's evaluation and its checkpoint (written just after evals.csv)
-        while not ((run / "evals.csv").exists() and (run / "checkpoint.pt").exists()) and time.time() < deadline \
-                and proc.poll() is None:
+        while (
+            not ((run / "evals.csv").exists() and (run / "checkpoint.pt").exists())
+            and time.time() < deadline
+            and proc.poll() is None
+        ):
             time.sleep(0.05)
         proc.send_signal(signal.SIGUSR1)
         _, stderr = proc.communicate(timeout=60)
@@ -52,5 +75,7 @@ def test_offline_wandb_holds_the_logged_numbers_and_a_resumed_run_keeps_its_id(d
     assert [int(r["epoch"]) for r in evals] == [1, 2, 3, 4]
     for row in evals:
         logged = history[int(row["step"])]
-        assert logged["charts/score"] == float(row["score"]) and logged["charts/return_mean"] == float(row["return_mean"])
+        assert logged["charts/score"] == float(row["score"]) and logged["charts/return_mean"] == float(
+            row["return_mean"]
+        )
         assert logged["losses/bc_loss"] > 0
