@@ -677,7 +677,8 @@ def make_d4rl_env(env_id: str, obs_dim: int | None = None, render: bool = False)
         env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS, **frames)
     if obs_dim is not None and env.observation_space.shape[0] != obs_dim:
         raise DatasetError(
-            f"{env_id} observations have {env.observation_space.shape[0]} dims but the data has {obs_dim}: pass the right --env"
+            f"{env_id} observations have {env.observation_space.shape[0]} dims but the data has {obs_dim}: "
+            "pass the right --env"
         )
     return env
 

@@ -544,16 +544,11 @@ def cost_rows(runs, algos, reference="fbc"):
         }
         shared = sorted(d for (algo, d) in by if algo == a and (reference, d) in by)
         if shared and a != reference:
-            ratio = lambda key, inverse=False: float(
-                np.mean(
-                    [  # noqa: E731
-                        (mean_of(reference, d, key) / mean_of(a, d, key))
-                        if inverse
-                        else (mean_of(a, d, key) / mean_of(reference, d, key))
-                        for d in shared
-                    ]
-                )
-            )
+
+            def ratio(key, inverse=False, a=a, shared=shared):
+                pairs = [(mean_of(a, d, key), mean_of(reference, d, key)) for d in shared]
+                return float(np.mean([ref / mine if inverse else mine / ref for mine, ref in pairs]))
+
             row.update(
                 params_x_ref=ratio("params"),
                 train_s_x_ref=ratio("train_seconds"),
@@ -850,14 +845,11 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
         plt.close(fig)
         pngs.append(path)
 
-    aggregate = lambda x: np.array(
-        [
-            iqm(x)[0],
-            metrics.aggregate_mean(x),  # noqa: E731
-            metrics.aggregate_median(x),
-            metrics.aggregate_optimality_gap(x),
-        ]
-    )
+    def aggregate(x):
+        return np.array(
+            [iqm(x)[0], metrics.aggregate_mean(x), metrics.aggregate_median(x), metrics.aggregate_optimality_gap(x)]
+        )
+
     rows_of, _, _ = assign_rows(runs)
     md, pngs = [], []
     for bench, (title, unit, scale) in BENCHMARKS.items():
@@ -871,7 +863,10 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             unfinished = [
                 f"`{r.dataset}` seed {r.seed}" for r in runs if r.algo == a and r.dataset in datasets and not r.finished
             ]
-            line = f"- {a.upper()}: {len(sc.runs) * len(sc.datasets)} runs, {len(sc.datasets)} of {len(datasets)} datasets × {len(sc.runs)} seeds"
+            line = (
+                f"- {a.upper()}: {len(sc.runs) * len(sc.datasets)} runs, "
+                f"{len(sc.datasets)} of {len(datasets)} datasets × {len(sc.runs)} seeds"
+            )
             if len(sc.runs) < 2:
                 line += "; no CIs: one seed per dataset (the bootstrap resamples seeds within a dataset)"
             if sc.left_out:
@@ -915,7 +910,8 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                 only = sorted(set(per_algo[x].datasets) ^ set(per_algo[y].datasets))
                 if only:
                     notes.append(
-                        f"{x.upper()} vs {y.upper()} leaves out {', '.join(f'`{d}`' for d in only)} (run by one of them only)"
+                        f"{x.upper()} vs {y.upper()} leaves out "
+                        f"{', '.join(f'`{d}`' for d in only)} (run by one of them only)"
                     )
                 if not common:
                     continue
@@ -934,9 +930,8 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                 for key, (mx, my, _, _) in pairs.items():
                     point = poi[key] if key in poi else probability_of_improvement(mx, my)
                     ci = np.ravel(poi_cis[key]) if key in poi_cis else None
-                    md.append(
-                        f"| {key.replace(',', ' vs ')} | {pair_datasets[key]} | {estimate(float(np.squeeze(point)), ci)} |"
-                    )
+                    cell = estimate(float(np.squeeze(point)), ci)
+                    md.append(f"| {key.replace(',', ' vs ')} | {pair_datasets[key]} | {cell} |")
                     if key == "FBC,DT":
                         sentence = improvement_sentence(
                             "fbc", "dt", float(np.squeeze(point)), ci, title, heading, pair_datasets[key]
@@ -1096,9 +1091,9 @@ def ablation_table(cells, groups, columns, options, extra=None, table_total=None
     average, then the total average if `table_total` (the datasets of the paper's whole table, D4RL's
     9) is given; a column per (method, setting). `groups`: [(average row's label, rows, the datasets
     the paper's group has)]; `extra`: (header, row -> cell) for one more column."""
-    fmt_scores = lambda v: (
-        f"{np.mean(list(v.values())):.2f} ± {np.std(list(v.values())):.2f} (n={len(v)})" if v else "—"
-    )  # noqa: E731
+
+    def fmt_scores(v):
+        return f"{np.mean(list(v.values())):.2f} ± {np.std(list(v.values())):.2f} (n={len(v)})" if v else "—"
 
     def average(label, rows, total):  # as Table 1's: "(k/N sets)" when it lacks some of the group's N
         cols = []
@@ -1139,12 +1134,10 @@ def dense_aggregates(paper_runs, dense_runs, algos, rows_of, reps: int, seed: in
     md = []
     methods = [a for a in algos if a in {r.algo for r in dense_runs}]
     dense_rows = {rows_of[row_dataset(r)][0] for r in dense_runs}
-    in_rows = lambda runs, bench: [
-        r
-        for r in runs
-        if rows_of[row_dataset(r)][1] == bench  # noqa: E731
-        and rows_of[row_dataset(r)][0] in dense_rows
-    ]
+
+    def in_rows(runs, bench):
+        return [r for r in runs if rows_of[row_dataset(r)][1] == bench and rows_of[row_dataset(r)][0] in dense_rows]
+
     for bench, (title, unit, scale) in BENCHMARKS.items():
         lines = []
         for mode, mode_runs in (("sparse", in_rows(paper_runs, bench)), ("dense", in_rows(dense_runs, bench))):
@@ -1178,8 +1171,9 @@ def dense_aggregates(paper_runs, dense_runs, algos, rows_of, reps: int, seed: in
         if lines:
             md += (
                 [
-                    f"Aggregates on {title.removeprefix('sparsified ')} (final {unit}; 95% CIs where every dataset has 2 seeds or more, "
-                    f"{reps} bootstrap repetitions, seed {seed}; the sparse runs of the datasets that have dense ones):",
+                    f"Aggregates on {title.removeprefix('sparsified ')} (final {unit}; "
+                    f"95% CIs where every dataset has 2 seeds or more, {reps} bootstrap repetitions, seed {seed}; "
+                    "the sparse runs of the datasets that have dense ones):",
                     "",
                     "| Rewards | Datasets × seeds | "
                     + " | ".join(f"IQM {a.upper()}" for a in methods)

@@ -145,7 +145,7 @@ def save_atomic(path: Path, write) -> None:
 
 
 class Stopped(Exception):
-    """SIGUSR1 (what benchmark.sh's SLURM tasks get before their time limit) or SIGTERM (preemption, Ctrl-C of a sweep)."""
+    """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
 
 STOPPED_EXIT = 75  # EX_TEMPFAIL, "try again later": benchmark.sh's SLURM task requeues a run that exits with it

@@ -84,7 +84,7 @@ class Args:
     each is evaluated on the same episodes and logged as score@<target>; the `score` column (and
     best/final score) is the first target's"""
     normalize_states: bool = True
-    """standardize states with the dataset mean/std (robomimic too: far closer to the paper's DT than raw states, README)"""
+    """standardize states with the dataset mean/std (robomimic too)"""
     eval_every: int = 10
     """evaluate every this many epochs (and always after the last)"""
     eval_episodes: int = 50
@@ -333,7 +333,7 @@ def save_atomic(path: Path, write) -> None:
 
 
 class Stopped(Exception):
-    """SIGUSR1 (what benchmark.sh's SLURM tasks get before their time limit) or SIGTERM (preemption, Ctrl-C of a sweep)."""
+    """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
 
 STOPPED_EXIT = 75  # EX_TEMPFAIL, "try again later": benchmark.sh's SLURM task requeues a run that exits with it

@@ -30,7 +30,7 @@ class Args:
     dataset: str = "hopper-medium-replay"
     """registered dataset name (see README) or a path to a local .hdf5 file"""
     top_percent: float = 10.0
-    """D4RL only: keep the trajectories whose final return is in this top percentage (robomimic keeps the successful ones)"""
+    """D4RL: keep the trajectories whose return is in this top percent (robomimic: successful ones)"""
     env: Optional[str] = None
     """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
     reward: Literal["sparse", "dense"] = "sparse"
@@ -167,7 +167,7 @@ def save_atomic(path: Path, write) -> None:
 
 
 class Stopped(Exception):
-    """SIGUSR1 (what benchmark.sh's SLURM tasks get before their time limit) or SIGTERM (preemption, Ctrl-C of a sweep)."""
+    """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
 
 STOPPED_EXIT = 75  # EX_TEMPFAIL, "try again later": benchmark.sh's SLURM task requeues a run that exits with it

@@ -35,7 +35,7 @@ class Args:
     dataset: str = "hopper-medium-replay"
     """registered dataset name (see README) or a path to a local .hdf5 file"""
     top_percent: float = 10.0
-    """D4RL only: keep the trajectories whose final return is in this top percentage (robomimic keeps the successful ones)"""
+    """D4RL: keep the trajectories whose return is in this top percent (robomimic: successful ones)"""
     env: Optional[str] = None
     """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
     reward: Literal["sparse", "dense"] = "sparse"
@@ -86,7 +86,7 @@ class Args:
     each is evaluated on the same episodes and logged as score@<target>; the `score` column (and
     best/final score) is the first target's"""
     normalize_states: bool = True
-    """standardize states with the dataset mean/std (robomimic too: far closer to the paper's DT than raw states, README)"""
+    """standardize states with the dataset mean/std (robomimic too)"""
     eval_every: int = 10
     """evaluate every this many epochs (and always after the last)"""
     eval_episodes: int = 50
@@ -354,7 +354,7 @@ def save_atomic(path: Path, write) -> None:
 
 
 class Stopped(Exception):
-    """SIGUSR1 (what benchmark.sh's SLURM tasks get before their time limit) or SIGTERM (preemption, Ctrl-C of a sweep)."""
+    """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
 
 STOPPED_EXIT = 75  # EX_TEMPFAIL, "try again later": benchmark.sh's SLURM task requeues a run that exits with it

@@ -23,8 +23,9 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bc  # noqa: E402
-import common  # noqa: E402
 from fixtures import training_drift  # noqa: E402
+
+import common  # noqa: E402
 
 DEFAULT = str(Path(__file__).resolve().parents[2] / "shared" / "datasets" / "hopper_medium_replay.hdf5")
 

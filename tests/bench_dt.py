@@ -30,9 +30,10 @@ import torch.nn as nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import common  # noqa: E402
 import dt  # noqa: E402
 from fixtures import training_drift  # noqa: E402
+
+import common  # noqa: E402
 
 
 class MHABlock(nn.Module):

@@ -23,8 +23,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
-import common  # noqa: E402
 import fbc  # noqa: E402
+
+import common  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 DEFAULT = [str(SHARED / f) for f in ("hopper_medium_replay.hdf5", "lift_mg_like.hdf5", "can_mg_like.hdf5")]

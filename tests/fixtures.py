@@ -323,7 +323,8 @@ def training_drift(module, paths, steps=6000, first=1000, **args):
         rates[path] = row
     base = rates[paths[0]][1]
     print(
-        f"\n{module.__name__}.py training over {steps} steps ({', '.join(f'{k}={v}' for k, v in args.items()) or 'defaults'}):"
+        f"\n{module.__name__}.py training over {steps} steps "
+        f"({', '.join(f'{k}={v}' for k, v in args.items()) or 'defaults'}):"
     )
     for path, (start, whole) in rates.items():
         print(

@@ -3,18 +3,18 @@ and training on a fraction of the trajectories."""
 
 import json
 
+import bc
+import dt
+import fbc
 import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
 import torch
-
-import bc
-import common
-import dt
-import fbc
 from test_bc import tiny
 from test_dt import RecordInputs, make_model, random_inputs, read_evals, tiny_args, weights
+
+import common
 
 
 def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, robomimic_dense_file, robomimic_file):

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from fixtures import d4rl_arrays, make_lift_file, write_d4rl
 from test_common import _rewrite_object
 

@@ -1,22 +1,22 @@
 """bc.py and fbc.py end to end in the real simulators, the filter, resume, determinism, NaN guard."""
 
 import json
-import re
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import bc
+import fbc
 import numpy as np
 import pytest
 import torch
-
-import bc
-import common
-import fbc
 from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
+
+import common
 
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY_KEYS = {"best_score", "final_score", "params", "train_seconds", "eval_seconds", "grad_steps_per_s"}
@@ -284,8 +284,9 @@ def test_fbc_is_bc_plus_the_filter():
     start = fbc_src.index("def keep_best_trajectories")
     pieces = [
         fbc_src[start : fbc_src.index("\n\n\n", start) + 3],
-        '    top_percent: float = 10.0\n    """D4RL only: keep the trajectories whose final return is in this top percentage (robomimic keeps the successful ones)"""\n',
-        '               + (f"__top{args.top_percent:g}" if args.top_percent != Args.top_percent else "")\n',
+        "    top_percent: float = 10.0\n"
+        '    """D4RL: keep the trajectories whose return is in this top percent (robomimic: successful ones)"""\n',
+        '        + (f"__top{args.top_percent:g}" if args.top_percent != Args.top_percent else "")\n',
         "    data = data.select(keep_best_trajectories(data, args.top_percent))\n"
         '    print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")\n',
     ]

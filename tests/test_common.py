@@ -20,9 +20,6 @@ import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
-
-import common
-from common import DatasetError
 from fixtures import (
     LIFT_ENV_ARGS_JSON,
     d4rl_arrays,
@@ -32,6 +29,9 @@ from fixtures import (
     write_d4rl,
     write_robomimic,
 )
+
+import common
+from common import DatasetError
 
 REPO = Path(common.__file__).resolve().parent
 

@@ -10,14 +10,14 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import cql
 import numpy as np
 import pytest
 import torch
 import tyro
+from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
 
 import common
-import cql
-from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
 
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY_KEYS = {

@@ -15,10 +15,11 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "algos"))
-import common  # noqa: E402
 import dt  # noqa: E402
 import fdt  # noqa: E402
 from fixtures import wandb_history  # noqa: E402
+
+import common  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -294,7 +295,8 @@ def test_evaluation_windows_and_target_return(benchmark, reward):
     rtg, states, timesteps = model.seen[3]
     np.testing.assert_array_equal(timesteps[0], [1, 2, 3])
     np.testing.assert_array_equal(states[0], [1, 2, 3])
-    # sparsified D4RL ("delayed"): the target stays; robomimic and dense rewards: the env's reward (1 at step 2) is subtracted
+    # sparsified D4RL ("delayed"): the target stays;
+    # robomimic and dense rewards: the env's reward (1 at step 2) is subtracted
     expected = [1.5, 1.5, 1.5] if (benchmark, reward) == ("d4rl", "sparse") else [1.5, 1.0, 1.0]
     np.testing.assert_allclose(rtg[0], expected)
 
@@ -493,8 +495,9 @@ def test_fdt_is_dt_plus_the_fbc_filter():
     start = fbc_src.index("def keep_best_trajectories")
     pieces = [
         fbc_src[start : fbc_src.index("\n\n\n", start) + 3],
-        '    top_percent: float = 10.0\n    """D4RL only: keep the trajectories whose final return is in this top percentage (robomimic keeps the successful ones)"""\n',
-        '               + (f"__top{args.top_percent:g}" if args.top_percent != Args.top_percent else "")\n',
+        "    top_percent: float = 10.0\n"
+        '    """D4RL: keep the trajectories whose return is in this top percent (robomimic: successful ones)"""\n',
+        '        + (f"__top{args.top_percent:g}" if args.top_percent != Args.top_percent else "")\n',
         "    data = data.select(keep_best_trajectories(data, args.top_percent))\n"
         '    print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")\n',
     ]

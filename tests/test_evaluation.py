@@ -1,13 +1,13 @@
 """BC/FBC's and CQL's evaluation loops: batched equals one env at a time, episode i is seeded
 seed + i, and exactly the first n episodes started are counted (DT's has the same tests in test_dt)."""
 
+import bc
+import cql
 import numpy as np
 import pytest
 import torch
 
-import bc
 import common
-import cql
 
 
 def make_policy(module, data, seed=0):

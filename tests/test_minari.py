@@ -6,17 +6,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import bc
+import dt
+import fbc
 import gymnasium as gym
 import numpy as np
 import pytest
-
-import bc
-import common
-import dt
-import fbc
-import report
 from test_bc import tiny
 from test_dt import tiny_args
+
+import common
+import report
 
 ROOT = Path(__file__).resolve().parents[1]
 DATASET_ID = "test/hopper/random-v0"

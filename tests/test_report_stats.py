@@ -11,9 +11,9 @@ import re
 import numpy as np
 import pytest
 import scipy.stats
+from test_report import make_run
 
 import report
-from test_report import make_run
 
 SWEEP = {
     ("fbc", "hopper-medium"): [90, 92, 94, 96, 150],
@@ -231,8 +231,8 @@ def test_ablation_sections_have_the_paper_layout_plots_and_the_dense_aggregates(
     dense = md.split("### Dense vs sparse rewards")[1].split("###")[0]
     assert ("| Dataset | DT sparse | DT dense | FBC sparse | FBC dense | DT − FBC (sparse / dense) |") in dense
     assert (
-        "| Hopper - Medium | 50.50 ± 0.50 (n=2) | 80.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 70.50 ± 0.50 (n=2) | -10.00 / +10.00 |"
-        in dense
+        "| Hopper - Medium | 50.50 ± 0.50 (n=2) | 80.50 ± 0.50 (n=2) | 60.50 ± 0.50 (n=2) | 70.50 ± 0.50 (n=2) "
+        "| -10.00 / +10.00 |" in dense
     )
     assert (
         "| **Medium Average** | 55.50 (2/3 sets) | 85.50 (2/3 sets) | 65.50 (2/3 sets) | 75.50 (2/3 sets) | |" in dense
@@ -278,8 +278,8 @@ def test_ablation_sentences_compare_settings_on_the_seeds_they_share(tmp_path):
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
     assert "Best top percent by final score per dataset; FBC: Hopper - Medium 10%." in md
     assert (
-        "| Hopper - Medium | 20.00 ± 0.00 (n=1) | 70.00 ± 0.00 (n=1) | 35.00 ± 25.00 (n=2) | 60.00 ± 0.00 (n=1) | +10.00 / +10.00 |"
-        in md
+        "| Hopper - Medium | 20.00 ± 0.00 (n=1) | 70.00 ± 0.00 (n=1) | 35.00 ± 25.00 (n=2) | 60.00 ± 0.00 (n=1) "
+        "| +10.00 / +10.00 |" in md
     )
 
 

@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from fixtures import numbers, read_evals
 from test_benchmark import ROOT, bench
 

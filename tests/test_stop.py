@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import pytest
-
 from fixtures import numbers, read_evals
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,13 +1,13 @@
 """--capture-video: the first env of an evaluation batch records its episode, in gymnasium MuJoCo
 (EGL offscreen) and in robosuite (agentview camera), in this process or in a worker."""
 
+import bc
 import imageio
 import numpy as np
 import pytest
-
-import bc
-import common
 from test_bc import tiny
+
+import common
 
 
 def play_and_save(data, path, workers):

@@ -10,7 +10,6 @@ import time
 from pathlib import Path
 
 import torch
-
 from fixtures import read_evals, wandb_history
 
 ROOT = Path(__file__).resolve().parents[1]
