@@ -16,6 +16,7 @@ import functools
 import gc
 import http.client
 import json
+import math
 import os
 import re
 import signal
@@ -257,13 +258,14 @@ class OfflineDataset:
         )
 
     def subsample(self, fraction: float, seed: int) -> "OfflineDataset":
-        """round(fraction x M) >= 1 whole trajectories drawn without replacement by `seed`, in file order:
-        the same ones for every algorithm at the same seed (`load_dataset` checks the fraction)."""
+        """The first ceil(fraction x M) >= 1 trajectories of one permutation drawn by `seed`, kept in file
+        order. The permutation depends on the seed alone, so at one seed the draws nest (10% within 25%
+        within 50%) and every algorithm gets the same ones (`load_dataset` checks the fraction)."""
         if fraction == 1:
             return self
-        count = max(1, round(fraction * self.num_trajectories))
+        count = max(1, math.ceil(fraction * self.num_trajectories - 1e-9))  # 0.1 x 30 is 3.0000000000000004
         keep = np.zeros(self.num_trajectories, dtype=bool)
-        keep[np.random.default_rng(seed).choice(self.num_trajectories, count, replace=False)] = True
+        keep[np.random.default_rng(seed).permutation(self.num_trajectories)[:count]] = True
         return self.select(keep)
 
     def make_env(self, check: bool = True) -> gym.Env:
@@ -438,8 +440,9 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
     """Parse a robomimic-layout file: one trajectory per demo, obs = ROBOMIMIC_OBS_KEYS concatenated.
 
     Sparse: 1 on the last step of a successful demo; dense: the file's rewards. A demo is successful
-    if any of its rewards is robosuite's success reward, 1 (it may drop back to 0 after success;
-    the dense files' shaped rewards stay below 1 until the task is done).
+    if any of its rewards reaches robosuite's success reward, the env's `reward_scale` (1 in robomimic's
+    files). The reward may drop back to 0 after success; the dense files' shaped rewards stay below
+    the success reward until the task is done, so "any reward > 0" would call every dense demo a success.
     """
     with h5py.File(path, "r") as f:
         env_args = json.loads(f["data"].attrs["env_args"])
@@ -460,10 +463,11 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
     _check_finite(
         path, observations=obs, actions=actions, next_observations=next_obs, rewards=np.concatenate(parts["rewards"])
     )
-    successes = np.array([(r >= 1 - 1e-4).any() for r in parts["rewards"]])  # robosuite scales success to 1.0
-    if reward == "dense" and all(np.isin(r, (0.0, 1.0)).all() for r in parts["rewards"]):
+    success_reward = float(env_args.get("env_kwargs", {}).get("reward_scale") or 1.0)
+    successes = np.array([(r >= success_reward * (1 - 1e-4)).any() for r in parts["rewards"]])
+    if reward == "dense" and all(np.isin(r, (0.0, success_reward)).all() for r in parts["rewards"]):
         raise DatasetError(
-            f"{path}: every reward is 0 or 1, a sparse file; --reward dense needs robomimic's shaped "
+            f"{path}: every reward is 0 or {success_reward:g}, a sparse file; --reward dense needs robomimic's shaped "
             "rewards (the low_dim_dense files: lift-mg-dense, can-mg-dense)"
         )
     # the evaluation env pays what the training rewards are: success only, or robosuite's shaped reward

@@ -136,7 +136,7 @@ def test_dt_trains_and_evaluates_without_return_conditioning(d4rl_file, tmp_path
 def test_a_data_fraction_keeps_whole_trajectories_the_same_for_every_algorithm(d4rl_file, tmp_path):
     full = common.load_dataset(str(d4rl_file))
     half = common.load_dataset(str(d4rl_file), data_fraction=0.5, seed=3)
-    assert half.num_trajectories == round(0.5 * full.num_trajectories)
+    assert half.num_trajectories == np.ceil(0.5 * full.num_trajectories)
     # each kept trajectory is one of the file's, whole: its rows equal that trajectory's rows
     full_trajs = {tuple(full.observations[s]): (s, n) for s, n in zip(full.traj_starts, full.traj_lengths)}
     for start, length in zip(half.traj_starts, half.traj_lengths):
@@ -154,6 +154,54 @@ def test_a_data_fraction_keeps_whole_trajectories_the_same_for_every_algorithm(d
     assert bc_summary["num_transitions"] == dt_summary["num_transitions"] == len(half.observations)
     with pytest.raises(common.DatasetError, match=r"--data-fraction must be in \(0, 1\]"):
         common.load_dataset(str(d4rl_file), data_fraction=1.5)
+
+
+def trajectory_keys(data):
+    """Each trajectory of `data` by its first state: which of the file's trajectories a draw kept."""
+    return {tuple(data.observations[s]) for s in data.traj_starts}
+
+
+def test_data_fraction_draws_nest_at_one_seed(d4rl_file):
+    """10% within 25% within 50% within all of it, at each seed: the data-size curve varies how many
+    trajectories, not which. ceil(F x N) of them, at least one."""
+    full = common.load_dataset(str(d4rl_file))
+    assert len(trajectory_keys(full)) == full.num_trajectories  # first states tell trajectories apart
+    for seed in range(4):
+        draws = [common.load_dataset(str(d4rl_file), data_fraction=f, seed=seed) for f in (0.1, 0.25, 0.5, 1.0)]
+        assert [d.num_trajectories for d in draws] == [
+            max(1, int(np.ceil(f * full.num_trajectories))) for f in (0.1, 0.25, 0.5, 1.0)
+        ]
+        keys = [trajectory_keys(d) for d in draws]
+        for smaller, larger in zip(keys, keys[1:]):
+            assert smaller < larger
+    # the seed still decides which trajectories: two seeds' halves differ
+    halves = [trajectory_keys(common.load_dataset(str(d4rl_file), data_fraction=0.5, seed=s)) for s in range(4)]
+    assert len({frozenset(h) for h in halves}) > 1
+
+
+def test_every_algorithm_trains_on_the_same_draw(d4rl_file, tmp_path, monkeypatch):
+    """The five scripts load the data through common.load_dataset with the same fraction and seed, and
+    train on what it returns (FBC/FDT filter that draw): the draw is the same trajectories for all."""
+    import cql
+    import fdt
+    from test_cql import tiny as cql_tiny
+
+    drawn = {}
+    load = common.load_dataset
+
+    def recording_load(*args, **kwargs):
+        data = load(*args, **kwargs)
+        drawn.setdefault(module, []).append(trajectory_keys(data))
+        return data
+
+    monkeypatch.setattr(common, "load_dataset", recording_load)
+    for module, make in ((bc, tiny), (fbc, tiny), (cql, cql_tiny), (dt, tiny_args), (fdt, tiny_args)):
+        run_dir = tmp_path / module.__name__
+        fields = dict(data_fraction=0.25, seed=5, epochs=1)
+        module.main(make(d4rl_file, run_dir, **fields) if module is cql else make(module, d4rl_file, run_dir, **fields))
+    expected = trajectory_keys(load(str(d4rl_file), data_fraction=0.25, seed=5))
+    assert set(drawn) == {bc, fbc, cql, dt, fdt}
+    assert all(draws == [expected] for draws in drawn.values())
 
 
 def test_a_bad_data_fraction_is_refused_before_a_download(monkeypatch):
