@@ -41,8 +41,9 @@ markdown_extensions:
   - pymdownx.highlight
   - pymdownx.inlinehilite
   - pymdownx.snippets:
-      # docs/results/index.md includes the report.md that report.py writes beside it
-      base_path: [docs]
+      # docs/results/index.md includes the report.md that report.py writes beside it, and
+      # docs/index.md README.md's results table (paths relative to docs/, then to the root)
+      base_path: [docs, .]
 
 # report.py --out docs/results writes report.md there; the results page includes it
 exclude_docs: |
