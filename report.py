@@ -48,17 +48,16 @@ from typing import Optional
 import numpy as np
 import tyro
 
+import common  # the dataset registry and the Minari id pattern, from their one source (common imports no torch)
+
 PAPER_ALGOS = ("bc", "cql", "dt", "fbc", "fdt")  # the paper's column order
-REGISTERED = {  # registered dataset name -> (table, row key)
-    **{
-        f"{env}-{split}": ("d4rl", (env, split))
-        for env in ("halfcheetah", "hopper", "walker2d")
-        for split in ("medium", "medium-replay", "medium-expert")
-    },
-    "lift-mg": ("robomimic", "lift"),
-    "can-mg": ("robomimic", "can"),
+# registered dataset name -> (table, row key): common.py's registry (its -dense robomimic sets are the
+# dense ablation's, not rows of Table 2)
+REGISTERED = {
+    **{f"{env}-{split}": ("d4rl", (env, split)) for env in common.D4RL_ENVS for split in common.D4RL_SPLITS},
+    **{name: ("robomimic", task) for name, (task, _) in common.ROBOMIMIC_SETS.items() if not name.endswith("-dense")},
 }
-D4RL_FAMILIES = {"halfcheetah": "Half Cheetah", "hopper": "Hopper", "walker2d": "Walker"}
+D4RL_FAMILIES = {"halfcheetah": "Half Cheetah", "hopper": "Hopper", "walker2d": "Walker"}  # common.D4RL_ENVS' names
 D4RL_GROUPS = {"medium": "Medium", "medium-replay": "Medium-Replay", "medium-expert": "Medium-Expert"}
 ROBOMIMIC_TASKS = {"lift": "Lift", "can": "Can"}
 COLORS = {"bc": "tab:gray", "cql": "tab:purple", "dt": "tab:blue", "fbc": "tab:red", "fdt": "tab:green"}
@@ -104,16 +103,13 @@ class Run:
         return self.summary is not None
 
 
-MINARI_ID = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)+-v[0-9]+")  # as common.py recognizes one
-
-
 def is_minari(arg: str) -> bool:
     """Whether a --dataset argument is a Minari dataset id (common.py's rule, less the file check)."""
     return (
         not arg.endswith((".hdf5", ".h5"))
         and not arg.startswith(("/", ".", "~"))
-        and arg.lower().removesuffix("-v2") not in REGISTERED
-        and MINARI_ID.fullmatch(arg) is not None
+        and arg.lower().removesuffix("-v2") not in common.DATASETS
+        and common.MINARI_ID.fullmatch(arg) is not None
     )
 
 
@@ -126,7 +122,16 @@ def dataset_name(arg: str) -> str:
     return arg.lower().removesuffix("-v2")
 
 
+# The paper's settings and budgets are the scripts' Args defaults; the scripts import torch, which the
+# report does not need, so these are copies, held equal to the scripts by tests/test_report_budgets.py.
 PAPER_SETTING = {"reward": "sparse", "data_fraction": 1.0, "top_percent": 10.0, "condition_on_return": True}
+PAPER_BUDGETS = {  # algo -> (gradient steps = epochs x steps_per_epoch, batch size)
+    "bc": (100 * 1000, 100),
+    "fbc": (100 * 1000, 100),
+    "cql": (100 * 1250, 2048),
+    "dt": (100 * 1000, 512),
+    "fdt": (100 * 1000, 512),
+}
 
 
 def run_setting(config: dict, dataset: str) -> tuple:
@@ -135,16 +140,26 @@ def run_setting(config: dict, dataset: str) -> tuple:
     D4RL and Minari's locomotion sets; runs whose config predates its "benchmark" go by the name)."""
     setting = [(k, config[k]) for k, paper in PAPER_SETTING.items() if k in config and config[k] != paper]
     k = config.get("context_len")
-    place = classify(dataset, config.get("env"))
-    benchmark = config.get("benchmark", place[0] if place else None)
+    benchmark = run_benchmark(config, dataset)
     if k is not None and benchmark is not None and k != paper_context_len(benchmark):
         setting.append(("context_len", k))
     return tuple(sorted(setting))
 
 
+def run_benchmark(config: dict, dataset: str) -> Optional[str]:
+    """ "d4rl", "robomimic" or "minari": the config's "benchmark" (DT and FDT write it), else the name's table."""
+    place = classify(dataset, config.get("env"))
+    return config.get("benchmark", place[0] if place else None)
+
+
 def paper_context_len(benchmark: str) -> int:
     """DT's K in the paper (and the scripts' default): 1 on robomimic, 20 on the locomotion tasks."""
     return 1 if benchmark == "robomimic" else 20
+
+
+def count(n: int, noun: str) -> str:
+    """ "1 dataset", "2 datasets": a number and its noun, in the number's grammar."""
+    return f"{n} {noun}{'s' * (n != 1)}"
 
 
 def read_json(path: Path) -> Optional[dict]:
@@ -414,61 +429,82 @@ def build_tables(runs, algos, metric) -> list[Table]:
     return tables
 
 
-def run_budget(run: Run) -> Optional[tuple[int, int, int]]:
-    """(gradient steps, batch size, context length: 1 without one) a run was given, from its config."""
+def run_budget(run: Run) -> Optional[tuple[int, int, int, Optional[float]]]:
+    """(gradient steps, batch size, context length: 1 without one, share of the method's paper budget)
+    a run was given, from its config; the share (None for a method without one) counts samples, steps x
+    batch x K, against the method's own paper steps x batch x K on the run's benchmark."""
     c = run.config
     if not {"epochs", "steps_per_epoch", "batch_size"} <= c.keys():
         return None
-    return int(c["epochs"]) * int(c["steps_per_epoch"]), int(c["batch_size"]), int(c.get("context_len") or 1)
+    steps, batch, k = int(c["epochs"]) * int(c["steps_per_epoch"]), int(c["batch_size"]), int(c.get("context_len") or 1)
+    share = None
+    if run.algo in PAPER_BUDGETS:
+        paper_steps, paper_batch = PAPER_BUDGETS[run.algo]
+        benchmark = run_benchmark(c, run.dataset)
+        paper_k = 1 if c.get("context_len") is None else paper_context_len(benchmark) if benchmark else None
+        share = steps * batch * k / (paper_steps * paper_batch * paper_k) if paper_k else None
+    return steps, batch, k, share
 
 
-def table_budgets(table: Table, runs: list[Run], algos) -> dict:
-    """algo -> the distinct budgets of its finished runs on the table's datasets, when they are not all
-    the same across methods; {} when every method had the same (the paper sweep: nothing to say)."""
-    datasets = {d for _, cells, _ in table.rows for c in cells.values() for d in c.datasets}
+def method_budgets(runs: list[Run], algos) -> dict:
+    """algo -> the distinct budgets (`run_budget`) of its finished runs among `runs`, for those with any."""
     budgets = {
-        a: sorted(
-            {
-                b
-                for r in runs
-                if r.algo == a and r.dataset in datasets and r.finished and (b := run_budget(r)) is not None
-            }
-        )
+        a: sorted({b for r in runs if r.algo == a and r.finished and (b := run_budget(r))}, key=lambda b: b[:3])
         for a in algos
     }
-    budgets = {a: b for a, b in budgets.items() if b}
-    return budgets if len({tuple(b) for b in budgets.values()}) > 1 else {}
+    return {a: b for a, b in budgets.items() if b}
+
+
+def table_runs(table: Table, runs: list[Run]) -> list[tuple[str, Run]]:
+    """(row label, run) of the runs that fill the table's dataset rows."""
+    return [
+        (label, r)
+        for label, cells, is_average in table.rows
+        if not is_average
+        for r in runs
+        if r.dataset in {d for c in cells.values() for d in c.datasets}
+    ]
+
+
+COST_ONLY = 100  # a share of its paper budget under 1/COST_ONLY of the largest share in a table: "(cost only)"
+
+
+def percent(fraction: float) -> str:
+    return f"{100 * fraction:.3g}%"
 
 
 def budget_line(budgets: dict) -> tuple[str, set]:
-    """The line naming each method's budget, and the methods under a tenth of the largest ("cost only")."""
-    samples = {a: max(steps * batch * k for steps, batch, k in b) for a, b in budgets.items()}
-    steps_of = {a: max(steps for steps, _, _ in b) for a, b in budgets.items()}
-    # 50 steps of batch 512 x 20 see half the samples of 10,000 steps of batch 100, and learn nothing
-    cost_only = {
-        a for a in budgets if samples[a] < max(samples.values()) / 10 or steps_of[a] < max(steps_of.values()) / 10
-    }
+    """The line naming each method's budgets, as run and as a share of its own paper budget, and the
+    methods marked "(cost only)". Raw samples do not compare across methods (a DT sample is a window of
+    K steps), so each is measured against its own paper budget; the quick profile's DT at 0.375% beside
+    FBC at 10% learns, the cost profile's at 0.05% does not."""
+    shares = {a: max(s for *_, s in b) for a, b in budgets.items() if all(s is not None for *_, s in b)}
+    cost_only = {a for a, s in shares.items() if s < max(shares.values()) / COST_ONLY}
     parts = [
         f"{a.upper()} "
-        + " or ".join(f"{steps:,} steps × batch {batch}" + (f" × K {k}" if k > 1 else "") for steps, batch, k in b)
-        + f" = {samples[a]:,} samples"
+        + " or ".join(
+            f"{steps:,} steps × {batch:,}"
+            + (f" × K {k}" if k > 1 else "")
+            + (f" ({percent(share)} of its paper budget)" if share is not None else "")
+            for steps, batch, k, share in b
+        )
         for a, b in budgets.items()
     ]
     legend = (
-        " (cost only): under a tenth of the largest in gradient steps or in samples, a budget that measures "
-        "a method's cost, not what it can learn."
+        f" (cost only): a share of its paper budget under 1/{COST_ONLY} of the largest share in this table, a "
+        "budget that measures the method's cost, not what it can learn."
         if cost_only
         else ""
     )
     return (
-        "Budgets differ between the methods of this table (gradient steps × batch × context length): "
-        + "; ".join(parts)
-        + "."
-        + legend
+        "Budgets (gradient steps × batch × context length K; the share of each method's own paper budget, "
+        "its script's defaults): " + "; ".join(parts) + "." + legend
     ), cost_only
 
 
-def table_markdown(table: Table, algos, expected: int, budgets: Optional[dict] = None) -> str:
+def table_markdown(table: Table, algos, expected: int, runs: list[Run]) -> str:
+    placed = table_runs(table, runs)
+    budgets = method_budgets([r for _, r in placed], algos)
     note, cost_only = budget_line(budgets) if budgets else ("", set())
     header = "| Dataset | " + " | ".join(a.upper() + (" (cost only)" if a in cost_only else "") for a in algos) + " |"
     lines = [header, "|" + "---|" * (len(algos) + 1)]
@@ -480,7 +516,8 @@ def table_markdown(table: Table, algos, expected: int, budgets: Optional[dict] =
         lines.append("Rows from local files: " + "; ".join(table.sources) + ".")
     if note:
         lines += ["", note]
-    return "\n".join(lines)
+    mixed = mixed_budgets(placed, "A cell over them averages runs of different budgets")
+    return "\n".join(lines + ([""] + mixed[:1] if mixed else []))
 
 
 def table_csv_rows(table: Table, algos, metric, expected):
@@ -780,7 +817,8 @@ def estimate(point, ci=None) -> str:
 
 
 def improvement_sentence(x, y, point, ci, bench_title, heading, datasets) -> str:
-    head = f"P({x.upper()} > {y.upper()}) = {estimate(point, ci)} on {bench_title} ({heading}, {datasets} datasets)"
+    head = f"P({x.upper()} > {y.upper()}) = {estimate(point, ci)} on {bench_title} "
+    head += f"({heading}, {count(datasets, 'dataset')})"
     if ci is None:
         return head + ": no CI (one seed per dataset), so no conclusion."
     if ci[0] > 0.5:
@@ -864,8 +902,8 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                 f"`{r.dataset}` seed {r.seed}" for r in runs if r.algo == a and r.dataset in datasets and not r.finished
             ]
             line = (
-                f"- {a.upper()}: {len(sc.runs) * len(sc.datasets)} runs, "
-                f"{len(sc.datasets)} of {len(datasets)} datasets × {len(sc.runs)} seeds"
+                f"- {a.upper()}: {count(len(sc.runs) * len(sc.datasets), 'run')}, "
+                f"{len(sc.datasets)} of {len(datasets)} datasets × {count(len(sc.runs), 'seed')}"
             )
             if len(sc.runs) < 2:
                 line += "; no CIs: one seed per dataset (the bootstrap resamples seeds within a dataset)"
@@ -876,12 +914,8 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             md.append(line)
         md.append("")
         bootstrapped = [a for a, sc in per_algo.items() if len(sc.runs) >= 2]
-        budgets = {
-            a: sorted({b for row in sc.runs for r in row if (b := run_budget(r)) is not None})
-            for a, sc in per_algo.items()
-        }
-        budgets = {a: b for a, b in budgets.items() if b}
-        cost_only = budget_line(budgets)[1] if len({tuple(b) for b in budgets.values()}) > 1 else set()
+        budgets = method_budgets([r for sc in per_algo.values() for row in sc.runs for r in row], per_algo)
+        cost_only = budget_line(budgets)[1] if budgets else set()
 
         for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
             matrices = {a: sc.matrix(metric, scale) for a, sc in per_algo.items()}
@@ -939,8 +973,8 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                         if cost_only & {"fbc", "dt"}:  # the table's budget line, in the one sentence a reader quotes
                             sentence += (
                                 f" But {' and '.join(sorted(a.upper() for a in cost_only & {'fbc', 'dt'}))} "
-                                "trained on a cost-only budget (under a tenth of the largest), so this compares "
-                                "budgets, not methods."
+                                f"trained on a cost-only budget (a share of its paper budget under 1/{COST_ONLY} of "
+                                "the largest), so this compares budgets, not methods."
                             )
                         sentences.append(sentence)
                 md.append("")
@@ -1330,10 +1364,10 @@ def ablation_section(
     return md
 
 
-def mixed_budgets(runs) -> list[str]:
-    """A warning when a method's runs on one dataset of an ablation had more than one budget (a quick
-    sweep's runs beside a paper sweep's in one folder), so its settings differ in more than the
-    setting. `runs`: (row label, run) pairs."""
+def mixed_budgets(runs, consequence="These settings differ in their budget too") -> list[str]:
+    """A warning when a method's runs on one dataset had more than one budget (a quick sweep's runs beside
+    a paper sweep's in one folder), so its cell (an ablation's settings) differs in more than the method
+    (the setting). `runs`: (row label, run) pairs."""
     budgets = {}
     for row, r in runs:
         if r.finished and (b := run_budget(r)) is not None:
@@ -1346,7 +1380,7 @@ def mixed_budgets(runs) -> list[str]:
         for (a, row), b in mixed.items()
     ]
     return [
-        f"**Mixed budgets**: {'; '.join(parts)}. These settings differ in their budget too; give each budget "
+        f"**Mixed budgets**: {'; '.join(parts)}. {consequence}; give each budget "
         "its own runs folder (benchmark.sh's defaults do).",
         "",
     ]
@@ -1455,7 +1489,8 @@ def main(args: Args) -> str:
         "per-dataset means ± mean of the per-dataset stds; `(k/N sets)` when it lacks some of its N datasets. "
         "Bold: best mean of the row."
         + (
-            f" {len(ablation_runs)} runs of ablation settings are not in these tables (section Ablations)."
+            f" {count(len(ablation_runs), 'run')} of ablation settings "
+            f"{'is' if len(ablation_runs) == 1 else 'are'} not in these tables (section Ablations)."
             if ablation_runs
             else ""
         ),
@@ -1469,7 +1504,7 @@ def main(args: Args) -> str:
             md += [
                 f"## {table.title} — {heading}",
                 "",
-                table_markdown(table, algos, args.expected_seeds, table_budgets(table, runs, algos)),
+                table_markdown(table, algos, args.expected_seeds, runs),
                 "",
             ]
             csv_rows += list(table_csv_rows(table, algos, metric, args.expected_seeds))
