@@ -40,6 +40,7 @@ import json
 import math
 import os
 import re
+import textwrap
 import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -599,10 +600,11 @@ def cost_rows(runs, algos, reference="fbc"):
 
 
 def equal_time_sentence(runs: list[Run], algos, dataset: str, label: str) -> Optional[str]:
-    """Each method's best score within the smallest total train time among the methods on `dataset`
-    (mean over its finished seeds): the paper's cost claim as a measured statement. The train time
-    at an evaluation is the run's train_seconds x its share of the gradient steps (steps run at one
-    speed)."""
+    """Each method's best score within the train time of the method that trains in the least time on
+    `dataset` (mean train_seconds over its finished seeds), taken as that method's longest run, so that
+    all its own evaluations count (a cut at its mean would drop the last one of its slower seeds): the
+    paper's cost claim as a measured statement. The train time at an evaluation is the run's
+    train_seconds x its share of the gradient steps (steps run at one speed)."""
     mine = {
         a: [
             r
@@ -620,7 +622,7 @@ def equal_time_sentence(runs: list[Run], algos, dataset: str, label: str) -> Opt
         return None
     train = {a: float(np.mean([float(r.summary["train_seconds"]) for r in rs])) for a, rs in mine.items()}
     shortest = min(train, key=train.get)
-    budget = train[shortest]
+    budget = max(float(r.summary["train_seconds"]) for r in mine[shortest])
     parts = []
     for a, rs in mine.items():
         bests = []
@@ -637,8 +639,8 @@ def equal_time_sentence(runs: list[Run], algos, dataset: str, label: str) -> Opt
             else f"{a.upper()} — (no evaluation that early)"
         )
     return (
-        f"{label}: within {budget:.0f} s of training ({shortest.upper()}'s total, the shortest), the best score "
-        f"reached: {', '.join(parts)} (mean over seeds)."
+        f"{label}: within {budget:.0f} s of training (the longest run of {shortest.upper()}, the method that trains "
+        f"in the least time), the best score reached: {', '.join(parts)} (mean over seeds)."
     )
 
 
@@ -702,11 +704,18 @@ def plot_curves(runs, algos, out: Path, expected: int) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for dataset in sorted({r.dataset for r in runs if r.finished}):
-        place = classify(dataset)
-        ylabel = {"robomimic": "success rate", "d4rl": "D4RL normalized score"}.get(
-            place[0] if place else None, "score"
+        # the score the runs logged (a Minari set's name fits a D4RL row, not its unit); older summaries
+        # name none: then the row's table says it
+        names = {r.summary["score"] for r in runs if r.dataset == dataset and r.finished and "score" in r.summary}
+        place = next((place for place, d in rows_of.items() if d == dataset), None)
+        ylabel = (
+            names.pop()
+            if len(names) == 1
+            else {"robomimic": "success rate", "d4rl": "D4RL normalized score"}.get(
+                place[0] if place else None, "score"
+            )
         )
-        title = f"{label_of[dataset]} ({dataset})" if dataset in label_of else dataset
+        title = f"{label_of[dataset]}\n({dataset})" if dataset in label_of else dataset
         for x_key, suffix, xlabel in (
             ("step", "", "gradient steps"),
             ("wall_s", "_wallclock", "wall-clock seconds (train + eval)"),
@@ -737,11 +746,23 @@ def plot_curves(runs, algos, out: Path, expected: int) -> list[Path]:
 
 
 def save_plot(fig, ax, path: Path, legend_size: int = 8, **labels) -> Path:
-    """The report's line plots' finish: title and axis labels, grid, legend; written to `path`."""
+    """The report's line plots' finish: title and axis labels, grid, legend; written to `path`. A title
+    wider than the figure (a long file name) gets a smaller font, down to 6 points, then wraps."""
     ax.set(**labels)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=legend_size)
     fig.tight_layout()
+    center = ax.bbox.x0 + ax.bbox.width / 2  # the title is centred on the axes, not on the figure
+    room = 1.9 * min(center, fig.bbox.width - center)
+    width = ax.title.get_window_extent(fig.canvas.get_renderer()).width
+    if width > room:
+        ax.title.set_fontsize(max(6.0, ax.title.get_fontsize() * room / width))
+        width = ax.title.get_window_extent(fig.canvas.get_renderer()).width
+        if width > room:
+            lines = ax.title.get_text().splitlines()
+            chars = int(max(map(len, lines)) * room / width)
+            ax.title.set_text("\n".join(textwrap.fill(line, chars) for line in lines))
+        fig.tight_layout()
     fig.savefig(path, dpi=120)
     return path
 
@@ -1070,14 +1091,19 @@ def row_dataset(run: Run) -> str:
 
 def ablation_rows(runs) -> dict:
     """`row_dataset` -> (row label, benchmark, group) for the ablation tables: the paper tables' rule,
-    one dataset per row (a registered name first), the rest each in a row of its own under "other".
-    The group is the paper's for the row (D4RL: the split) and orders the rows as its tables do."""
+    one dataset per row (a registered name first), the rest each in a row of its own, under "minari:<score>"
+    (Minari's own table, as in the report's) or "other:<score>", by the score its runs log, so that no
+    average mixes units. The group is the paper's for the row (D4RL: the split) and orders the rows as
+    its tables do."""
     rows_of, _, _ = assign_rows([replace(r, dataset=row_dataset(r)) for r in runs])
     taken = {name: place for place, name in rows_of.items()}
+    minari = {row_dataset(r) for r in runs if is_minari(str(r.config.get("dataset", "")))}
+    units = {row_dataset(r): str(r.summary.get("score", "the score its script logs")) for r in runs if r.finished}
 
     def row(name):
         if name not in taken:
-            return f"`{name}`", "other", (0, 0, name)
+            kind = "minari" if name in minari else "other"
+            return f"`{name}`", f"{kind}:{units.get(name, 'the score its script logs')}", (0, 0, name)
         bench, key = taken[name]
         order = (
             (list(D4RL_GROUPS).index(key[1]), list(D4RL_FAMILIES).index(key[0]), key[1])
@@ -1091,7 +1117,8 @@ def ablation_rows(runs) -> dict:
 
 def ablation_cells(runs, options, rows) -> tuple[dict, dict]:
     """(row label, algo, values of `options`) -> {seed: final score} of the finished runs there, and
-    row label -> its benchmark ("d4rl", "robomimic", or "other"); `rows` is `ablation_rows`'s."""
+    row label -> its benchmark ("d4rl", "robomimic", "minari:<score>" or "other:<score>"); `rows` is
+    `ablation_rows`'s."""
     cells, bench_of = {}, {}
     for r in runs:
         row, bench, _ = rows[row_dataset(r)]
@@ -1162,57 +1189,67 @@ def ablation_table(cells, groups, columns, options, extra=None, table_total=None
 
 
 def dense_aggregates(paper_runs, dense_runs, algos, rows_of, reps: int, seed: int) -> list[str]:
-    """Per benchmark and reward mode, on the datasets that have dense runs: each method's IQM of the
-    final score and P(DT > FBC), with the aggregate section's 95% stratified-bootstrap CIs where every
-    dataset has 2 seeds or more."""
+    """Per benchmark, each method's IQM of the final score with sparse and with dense rewards, on the
+    datasets where it has finished runs of both (so the two modes compare like for like), and P(DT > FBC)
+    on those where both methods do; with the aggregate section's 95% stratified-bootstrap CIs where
+    every dataset has 2 seeds or more."""
     md = []
     methods = [a for a in algos if a in {r.algo for r in dense_runs}]
-    dense_rows = {rows_of[row_dataset(r)][0] for r in dense_runs}
-
-    def in_rows(runs, bench):
-        return [r for r in runs if rows_of[row_dataset(r)][1] == bench and rows_of[row_dataset(r)][0] in dense_rows]
-
     for bench, (title, unit, scale) in BENCHMARKS.items():
+        modes = {
+            mode: [r for r in runs if r.finished and rows_of[row_dataset(r)][1] == bench]
+            for mode, runs in (("sparse", paper_runs), ("dense", dense_runs))
+        }
+
+        def shared_rows(who):  # the rows where every method of `who` has runs of both modes
+            return set.intersection(
+                *({rows_of[row_dataset(r)][0] for r in modes[m] if r.algo == a} for a in who for m in modes)
+            )
+
+        def scores(mode, a, rows):  # a's runs of `mode` on `rows`, the same seeds on each
+            return benchmark_scores(
+                modes[mode], a, sorted({r.dataset for r in modes[mode] if rows_of[row_dataset(r)][0] in rows})
+            )
+
+        def seeds(n):
+            return f" ({count(n, 'seed')})"
+
         lines = []
-        for mode, mode_runs in (("sparse", in_rows(paper_runs, bench)), ("dense", in_rows(dense_runs, bench))):
-            datasets = sorted({r.dataset for r in mode_runs})
-            per_algo = {a: sc for a in methods if (sc := benchmark_scores(mode_runs, a, datasets)) is not None}
-            if not per_algo:
+        for a in methods:
+            rows = shared_rows([a])
+            if not rows:
                 continue
-            with_ci = {a: sc.matrix("final", scale) for a, sc in per_algo.items() if len(sc.runs) >= 2}
-            points, cis = interval_estimates(with_ci, iqm, reps, seed)
-            cells = [
-                estimate(float(points[a][0]), cis[a][:, 0])
-                if a in points  # no CI with one seed
-                else estimate(float(iqm(per_algo[a].matrix("final", scale))[0]))
-                if a in per_algo
-                else "—"
-                for a in methods
-            ]
-            poi = "—"
-            if "dt" in per_algo and "fbc" in per_algo:
-                common = [d for d in per_algo["dt"].datasets if d in per_algo["fbc"].datasets]
-                sx, sy = benchmark_scores(mode_runs, "dt", common), benchmark_scores(mode_runs, "fbc", common)
+            cells = []
+            for mode in modes:
+                sc = scores(mode, a, rows)
+                m = sc.matrix("final", scale)
+                if len(sc.runs) >= 2:
+                    point, ci = interval_estimates({a: m}, iqm, reps, seed)
+                    cells.append(estimate(float(point[a][0]), ci[a][:, 0]) + seeds(len(sc.runs)))
+                else:  # no CI with one seed
+                    cells.append(estimate(float(iqm(m)[0])) + seeds(len(sc.runs)))
+            lines.append(f"| IQM {a.upper()} | {len(rows)} | " + " | ".join(cells) + " |")
+        if {"dt", "fbc"} <= set(methods) and (rows := shared_rows(["dt", "fbc"])):
+            cells = []
+            for mode in modes:
+                sx, sy = scores(mode, "dt", rows), scores(mode, "fbc", rows)
                 mx, my = sx.matrix("final", scale), sy.matrix("final", scale)
                 if min(len(sx.runs), len(sy.runs)) >= 2:
                     point, ci = interval_estimates({"p": [mx, my]}, probability_of_improvement, reps, seed)
-                    poi = estimate(float(np.squeeze(point["p"])), np.ravel(ci["p"]))
+                    cells.append(estimate(float(np.squeeze(point["p"])), np.ravel(ci["p"])))
                 else:
-                    poi = estimate(probability_of_improvement(mx, my))
-                poi += f" ({len(common)} datasets)"
-            seeds = min(len(sc.runs) for sc in per_algo.values())
-            lines.append(f"| {mode} | {len(datasets)} × {seeds} | " + " | ".join(cells) + f" | {poi} |")
+                    cells.append(estimate(probability_of_improvement(mx, my)))
+            lines.append(f"| P(DT > FBC) | {len(rows)} | " + " | ".join(cells) + " |")
         if lines:
             md += (
                 [
-                    f"Aggregates on {title.removeprefix('sparsified ')} (final {unit}; "
-                    f"95% CIs where every dataset has 2 seeds or more, {reps} bootstrap repetitions, seed {seed}; "
-                    "the sparse runs of the datasets that have dense ones):",
+                    f"Aggregates on {title.removeprefix('sparsified ')} (final {unit}; 95% CIs where every dataset "
+                    f"has 2 seeds or more, {reps} bootstrap repetitions, seed {seed}): each method on the datasets "
+                    "where it has runs with both rewards (Datasets), P(DT > FBC) on those where both methods do; "
+                    "(k seeds): the seeds of each dataset.",
                     "",
-                    "| Rewards | Datasets × seeds | "
-                    + " | ".join(f"IQM {a.upper()}" for a in methods)
-                    + " | P(DT > FBC) |",
-                    "|---|---|" + "---|" * (len(methods) + 1),
+                    "| Statistic | Datasets | Sparse rewards | Dense rewards |",
+                    "|---|---|---|---|",
                 ]
                 + lines
                 + [""]
@@ -1287,6 +1324,18 @@ def ablation_section(
     paper's setting included, in the paper's per-benchmark table layout; plots of score against the
     swept value; the dense section's aggregate CIs; and one sentence computed from the numbers."""
     md, rows_of = [], ablation_rows(paper_runs + ablation_runs)
+    combined = [r for r in ablation_runs if not any({k for k, _ in r.setting} <= set(o) for o in ABLATIONS.values())]
+    if combined:
+        md += [
+            f"Left out: {count(len(combined), 'run')} whose setting changes the options of two ablations (each table "
+            "below varies one against the paper's setting, so it has no cell for them): "
+            + "; ".join(
+                f"{r.algo.upper()} `{r.dataset}` seed {r.seed} ({', '.join(f'{k} {v}' for k, v in r.setting)})"
+                for r in combined
+            )
+            + ".",
+            "",
+        ]
     for title, options in ABLATIONS.items():
         mine = [r for r in ablation_runs if {k for k, _ in r.setting} <= set(options)]
         if not mine:
@@ -1320,7 +1369,7 @@ def ablation_section(
             "",
         ]
         md += mixed_budgets([(label, r) for r in pool if (label := rows_of[row_dataset(r)][0]) in rows])
-        for bench in ("d4rl", "robomimic", "other"):
+        for bench in ablation_benchmarks(bench_of):
             bench_rows = [row for row in rows if bench_of[row] == bench]
             if bench_rows:
                 if bench == "d4rl":  # Table 1: each split's rows and average (of its 3), then the total (of 9)
@@ -1340,7 +1389,9 @@ def ablation_section(
                 heading = (
                     "D4RL, sparsified and dense"
                     if bench == "d4rl" and options == ("reward",)
-                    else (BENCHMARKS[bench][0] if bench in BENCHMARKS else "Other datasets")
+                    else BENCHMARKS[bench][0]
+                    if bench in BENCHMARKS
+                    else benchmark_name(bench, "datasets").replace("other", "Other", 1)
                 )
                 md += (
                     [f"{heading}:", ""]
@@ -1386,6 +1437,22 @@ def mixed_budgets(runs, consequence="These settings differ in their budget too")
     ]
 
 
+def ablation_benchmarks(bench_of: dict) -> list:
+    """The benchmarks of an ablation's rows in the report's order: D4RL, robomimic, Minari's, the others."""
+    return [b for b in ("d4rl", "robomimic") if b in bench_of.values()] + sorted(
+        {b for b in bench_of.values() if b not in BENCHMARKS}, key=lambda b: (not b.startswith("minari:"), b)
+    )
+
+
+def benchmark_name(bench: str, datasets: str) -> str:
+    """ "sparsified D4RL datasets", "Minari datasets (return)", "other datasets (success rate)": the noun
+    `datasets` of an ablation benchmark."""
+    if bench in BENCHMARKS:
+        return f"{BENCHMARKS[bench][0]} {datasets}"
+    kind, unit = bench.split(":", 1)
+    return f"{'Minari' if kind == 'minari' else 'other'} {datasets} ({unit})"
+
+
 def ablation_sentence(options, rows, columns, cells, bench_of) -> str:
     """What the ablation's table shows, in one sentence computed from its cells, paired by seed; means
     over datasets stay within one benchmark (a normalized score and a success rate do not average)."""
@@ -1395,53 +1462,83 @@ def ablation_sentence(options, rows, columns, cells, bench_of) -> str:
 
     def mean_by_benchmark(label, difference):  # "<label> +x over n <benchmark> datasets", one per benchmark with any
         parts = []
-        for bench in ("d4rl", "robomimic", "other"):
+        for bench in ablation_benchmarks(bench_of):
             ds = [d for row in rows if bench_of[row] == bench and (d := difference(row)) is not None]
             if ds:
-                name = BENCHMARKS[bench][0] if bench in BENCHMARKS else "other datasets"
-                parts.append(f"{label} {np.mean(ds):+.2f} over {len(ds)} {name} dataset{'s' * (len(ds) > 1)}")
+                name = benchmark_name(bench, "dataset" + "s" * (len(ds) != 1))
+                parts.append(f"{label} {np.mean(ds):+.2f} over {len(ds)} {name}")
         return parts
 
+    def unshared(row, a, va, b, vb):  # both cells have finished runs, but on no common seed
+        x, y = cells.get((row, a, va)), cells.get((row, b, vb))
+        return bool(x) and bool(y) and not set(x) & set(y)
+
+    def no_seed(what, where):
+        return f"{what} share no seed ({', '.join(where)}), so nothing there is paired" if where else ""
+
+    def sentence(*parts):
+        return " ".join(p[0].upper() + p[1:] + "." for p in parts if p)
+
     if options == ("reward",):
-        counts = {}
+        counts, apart = {}, []
         for mode in ("dense", "sparse"):
             signs = [d for row in rows if (d := diff(row, "dt", (mode,), "fbc", (mode,))) is not None]
             counts[mode] = (sum(d > 0 for d in signs), len(signs))
+            apart += [f"{row} ({mode})" for row in rows if unshared(row, "dt", (mode,), "fbc", (mode,))]
         if not counts["dense"][1] and not counts["sparse"][1]:
-            return "No dataset has both DT and FBC runs to compare."
-        return (
+            return sentence("no dataset has both DT and FBC runs on a shared seed", no_seed("DT and FBC", apart))
+        return sentence(
             f"DT − FBC (final score) is positive on {counts['dense'][0]} of {counts['dense'][1]} datasets with dense "
-            f"rewards, and on {counts['sparse'][0]} of {counts['sparse'][1]} with sparse ones."
+            f"rewards, and on {counts['sparse'][0]} of {counts['sparse'][1]} with sparse ones",
+            no_seed("DT and FBC", apart),
         )
     if options == ("top_percent",):
         parts = []
         for a in sorted({a for a, _ in columns}):
-            best = []
+            best, apart = [], []
             for row in rows:
                 keys = [(row, a, v) for aa, v in columns if aa == a and cells.get((row, a, v))]
-                means = paired_means(cells, keys) if keys else None
+                if len(keys) < 2:
+                    continue  # one setting: nothing to choose from
+                means = paired_means(cells, keys)
                 if means:
                     best.append(f"{row} {keys[int(np.argmax(means))][2][0]:g}%")
-            parts.append(f"{a.upper()}: {', '.join(best)}")
-        return "Best top percent by final score per dataset; " + "; ".join(parts) + "."
+                else:
+                    apart.append(row)
+            said = ", ".join(best) + ("; " if best and apart else "")
+            said += f"its settings share no seed on {', '.join(apart)}" if apart else ""
+            parts += [f"{a.upper()}: {said}"] if said else []
+        return (
+            "Best top percent by final score per dataset; " + "; ".join(parts) + "."
+            if parts
+            else "No dataset has two top percents of one method to compare."
+        )
     if options == ("condition_on_return", "context_len"):
-        parts = []
+        parts, apart = [], []
         for a in sorted({a for a, _ in columns}):
             for k in sorted({v[1] for aa, v in columns if aa == a}):
                 parts += mean_by_benchmark(f"{a.upper()} K={k}:", lambda row: diff(row, a, (True, k), a, (False, k)))
-        return (
-            "Return conditioning minus none (final score, mean over datasets): " + "; ".join(parts) + "."
+                apart += [f"{a.upper()} K={k} on {row}" for row in rows if unshared(row, a, (True, k), a, (False, k))]
+        return sentence(
+            "return conditioning minus none (final score, mean over datasets): " + "; ".join(parts)
             if parts
-            else "No dataset has runs with and without return conditioning at the same K."
+            else ""
+            if apart
+            else "no dataset has runs with and without return conditioning at the same K",
+            no_seed("runs with and without return conditioning", apart),
         )
     fractions = sorted({v[0] for _, v in columns})
-    parts = []
+    parts, apart = [], []
     for f in fractions:
         parts += mean_by_benchmark(f"{100 * f:g}%:", lambda row: diff(row, "fbc", (f,), "dt", (f,)))
-    return (
-        "FBC − DT (final score, mean over datasets) by data fraction: " + "; ".join(parts) + "."
+        apart += [f"{row} at {100 * f:g}%" for row in rows if unshared(row, "fbc", (f,), "dt", (f,))]
+    return sentence(
+        "FBC − DT (final score, mean over datasets) by data fraction: " + "; ".join(parts)
         if parts
-        else "No dataset has FBC and DT runs at the same data fraction."
+        else ""
+        if apart
+        else "no dataset has FBC and DT runs at the same data fraction",
+        no_seed("FBC and DT", apart),
     )
 
 
@@ -1487,7 +1584,8 @@ def main(args: Args) -> str:
         f"(population std) of the finished runs; `(n=k)` when a cell has k ≠ {args.expected_seeds} seeds, "
         "`+k unfinished` for runs without summary.json (not averaged in), `—` for none. Averages: mean of the "
         "per-dataset means ± mean of the per-dataset stds; `(k/N sets)` when it lacks some of its N datasets. "
-        "Bold: best mean of the row."
+        "Bold: the best mean of a row at the printed precision (ties all bold); on an average row only among "
+        "the methods that cover the most of its datasets, as a mean over fewer datasets is another number."
         + (
             f" {count(len(ablation_runs), 'run')} of ablation settings "
             f"{'is' if len(ablation_runs) == 1 else 'are'} not in these tables (section Ablations)."

@@ -107,7 +107,7 @@ def test_a_method_with_one_run_gets_no_ci_and_the_report_says_why(text):
     md, _, _ = text
     rows, _ = section(md, "sparsified D4RL", "Final evaluation")
     assert parse(rows["CQL"][0]) == (0.30, None)
-    assert "- CQL: 1 runs, 1 of 2 datasets × 1 seeds; no CIs: one seed per dataset" in md
+    assert "- CQL: 1 run, 1 of 2 datasets × 1 seed; no CIs: one seed per dataset" in md
     assert parse(rows["FBC vs CQL"][1])[1] is None
 
 
@@ -238,8 +238,9 @@ def test_ablation_sections_have_the_paper_layout_plots_and_the_dense_aggregates(
         "| **Medium Average** | 55.50 (2/3 sets) | 85.50 (2/3 sets) | 65.50 (2/3 sets) | 75.50 (2/3 sets) | |" in dense
     )
     assert "| **Total Average** | 55.50 (2/9 sets) |" in dense  # Table 1's group and total rows
-    assert "| sparse | 2 × 2 | 0.55 [0.55, 0.56] | 0.66 [0.65, 0.66] | 0.00 [0.00, 0.00] (2 datasets) |" in dense
-    assert "| dense | 2 × 2 | 0.85 [0.85, 0.86] | 0.76 [0.75, 0.76] | 1.00 [1.00, 1.00] (2 datasets) |" in dense
+    assert "| IQM DT | 2 | 0.55 [0.55, 0.56] (2 seeds) | 0.85 [0.85, 0.86] (2 seeds) |" in dense
+    assert "| IQM FBC | 2 | 0.66 [0.65, 0.66] (2 seeds) | 0.76 [0.75, 0.76] (2 seeds) |" in dense
+    assert "| P(DT > FBC) | 2 | 0.00 [0.00, 0.00] | 1.00 [1.00, 1.00] |" in dense
     assert "positive on 2 of 2 datasets with dense rewards, and on 0 of 2 with sparse ones" in dense
     filt = md.split("### How much to filter (top percent)")[1].split("###")[0]
     assert "Walker" not in filt  # only the datasets the sweep ran on
@@ -300,7 +301,10 @@ def test_ablation_rows_keep_each_dataset_apart(tmp_path):
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
     filt = md.split("### How much to filter (top percent)")[1].split("###")[0]
     assert "| Hopper - Medium | 90.50 ± 0.00 (n=1) | 60.00 ± 0.00 (n=1) |" in filt
-    assert "| `hopper_medium` | 10.50 ± 0.00 (n=1) | 10.00 ± 0.00 (n=1) |" in filt.split("Other datasets:")[1]
+    assert (
+        "| `hopper_medium` | 10.50 ± 0.00 (n=1) | 10.00 ± 0.00 (n=1) |"
+        in filt.split("Other datasets (the score its script logs):")[1]
+    )
     dense = md.split("### Dense vs sparse rewards")[1].split("###")[0]
     assert "| Lift | 0.60 ± 0.00 (n=1) | 0.80 ± 0.00 (n=1) |" in dense
     assert "0.30" not in dense  # lift-mg-dense's sparse run is neither lift-mg's nor a row: nothing swept there
@@ -388,64 +392,9 @@ def test_report_reads_the_real_output_of_every_script(d4rl_file, tmp_path):
     ]
 
 
-def set_config(run, **fields):
-    config = json.loads((run / "config.json").read_text())
-    (run / "config.json").write_text(json.dumps({**config, **fields}))
-
-
 def set_summary(run, **fields):
     summary = json.loads((run / "summary.json").read_text())
     (run / "summary.json").write_text(json.dumps({**summary, **fields}))
-
-
-def test_unequal_budgets_get_a_budget_line_and_cost_only_marks(tmp_path):
-    root = tmp_path / "runs"
-    for seed in (0, 1):
-        set_config(make_run(root, "fbc", "hopper-medium", seed, 60.0), batch_size=100)  # 2 x 1000 steps
-        set_config(make_run(root, "bc", "hopper-medium", seed, 50.0), batch_size=100)
-        set_config(
-            make_run(root, "dt", "hopper-medium", seed, 2.0),
-            batch_size=512,
-            context_len=20,
-            epochs=2,
-            steps_per_epoch=25,
-        )  # 50 steps: half FBC's samples, 1/40 of its steps
-    md = report.main(
-        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False, expected_seeds=2)
-    )
-    table = md.split("## Table 1: sparsified D4RL, normalized score — final evaluation")[1].split("\n## ")[0]
-    assert "| Dataset | BC | DT (cost only) | FBC |" in table
-    assert (
-        "BC 2,000 steps × batch 100 = 200,000 samples; DT 50 steps × batch 512 × K 20 = 512,000 samples; "
-        "FBC 2,000 steps × batch 100 = 200,000 samples"
-    ) in table
-    assert "But DT trained on a cost-only budget (under a tenth of the largest), so this compares budgets" in md
-
-
-def test_unequal_budgets_within_ten_times_get_the_line_but_no_mark(tmp_path):
-    root = tmp_path / "runs"
-    for seed in (0, 1):  # the quick profile's: DT 3k steps x 64 x K 20, FBC 10k steps x 100 (a quarter of the samples)
-        set_config(make_run(root, "fbc", "hopper-medium", seed, 60.0), batch_size=100, epochs=10)
-        set_config(
-            make_run(root, "dt", "hopper-medium", seed, 50.0),
-            batch_size=64,
-            context_len=20,
-            epochs=6,
-            steps_per_epoch=500,
-        )
-    md = report.main(
-        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False, expected_seeds=2)
-    )
-    assert "DT 3,000 steps × batch 64 × K 20 = 3,840,000 samples" in md and "(cost only)" not in md
-
-
-def test_equal_budgets_print_nothing_extra(tmp_path):
-    root = tmp_path / "runs"
-    for seed in (0, 1):
-        for algo in ("bc", "fbc", "dt"):
-            set_config(make_run(root, algo, "hopper-medium", seed, 50.0), batch_size=256, context_len=1)
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
-    assert "Budgets differ" not in md and "(cost only)" not in md
 
 
 def test_the_equal_training_time_sentence_matches_a_hand_computation(tmp_path):
@@ -457,6 +406,7 @@ def test_the_equal_training_time_sentence_matches_a_hand_computation(tmp_path):
         set_summary(make_run(root, "dt", "hopper-medium", seed, 90.0, best=(40.0, 80.0)[seed]), train_seconds=12.0)
     md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
     assert (
-        "- Hopper - Medium: within 7 s of training (FBC's total, the shortest), the best score reached: "
+        "- Hopper - Medium: within 7 s of training (the longest run of FBC, the method that trains in the least time), "
+        "the best score reached: "
         "DT 60.00, FBC 70.00 (mean over seeds)."
     ) in md
