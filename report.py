@@ -22,6 +22,9 @@ How the numbers are made:
   split (medium, medium-replay, medium-expert) for D4RL, task (lift, can) for robomimic, so a local
   file `hopper_medium_replay.hdf5` fills "Hopper - Medium Replay". A name that fits no row (or a
   second name for a row already filled) goes to "Other datasets".
+- Budgets: under each table, every method's gradient steps × batch (× K) and its share of its own
+  paper budget (its script's defaults, `PAPER_BUDGETS`); a method whose share is under 1/100 of the
+  table's largest is marked "(cost only)", and the aggregate sentence on FBC vs DT says so.
 - Learning curves: finished runs only, each method's mean over seeds at the evaluation steps all of
   its seeds share, with a 95% confidence band of 1.96 x sample std (ddof=1) / sqrt(n).
 - Aggregate statistics (Agarwal et al. 2021, with `rliable`): per benchmark (D4RL normalized score
