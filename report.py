@@ -101,10 +101,28 @@ class Run:
     summary: Optional[dict]  # None while unfinished
     evals: dict = field(default_factory=dict)  # column -> np.ndarray, from evals.csv
     setting: tuple = ()  # an ablation's (option, value) pairs that differ from the paper's; () for the paper's runs
+    reevaluated: Optional[dict] = None  # policy_best.pt played on fresh episodes (`read_reevaluation`)
 
     @property
     def finished(self) -> bool:
         return self.summary is not None
+
+
+# the scores a table can show: the summary's final and best, and the best policy re-evaluated
+METRICS = {
+    "final": "final evaluation",
+    "best": "best during training",
+    "reevaluated": "best, re-evaluated on fresh episodes",
+}
+
+
+def score_of(run: Run, metric: str) -> Optional[float]:
+    """A finished run's score for `metric` (None for an unfinished run, or a run never re-evaluated)."""
+    if not run.finished:
+        return None
+    if metric == "reevaluated":
+        return None if run.reevaluated is None else float(run.reevaluated["mean"])
+    return float(run.summary[f"{metric}_score"])
 
 
 def is_minari(arg: str) -> bool:
@@ -185,6 +203,24 @@ def read_evals(path: Path) -> dict:
     return {key: np.array([float(r[key]) if r[key] not in ("", None) else np.nan for r in rows]) for key in rows[0]}
 
 
+def read_reevaluation(folder: Path, warnings: list) -> Optional[dict]:
+    """The folder's `evaluate_policy_best_<eval seed>.json` (written by `--evaluate <run>/policy_best.pt`)
+    with the most episodes, the lowest eval seed among equals; None without one. A file without an
+    integer "episodes" and a finite "mean" is named in `warnings` and left out."""
+    found = []
+    for path in sorted(folder.glob("evaluate_policy_best_*.json")):
+        data = read_json(path)
+        try:
+            episodes, mean, eval_seed = int(data["episodes"]), float(data["mean"]), int(data.get("eval_seed", 0))
+            if data.get("policy", "policy_best.pt") != "policy_best.pt" or episodes < 1 or not math.isfinite(mean):
+                raise ValueError
+        except (KeyError, TypeError, ValueError):
+            warnings.append(f"{path}: not an evaluation of policy_best.pt with episodes and mean, left out")
+            continue
+        found.append((-episodes, eval_seed, path.name, {**data, "file": path.name}))
+    return min(found, key=lambda f: f[:3])[3] if found else None
+
+
 def load_runs(root: Path) -> tuple[list[Run], list[str]]:
     """Every run folder under `root`; a second folder of the same (algo, dataset, seed) is left out
     (a finished one is preferred) and named in the returned warnings."""
@@ -204,7 +240,15 @@ def load_runs(root: Path) -> tuple[list[Run], list[str]]:
             warnings.append(f"{folder}: no algo/dataset/seed in summary.json or config.json, left out")
             continue
         run = Run(
-            folder, algo, dataset, seed, config, summary, read_evals(folder / "evals.csv"), run_setting(config, dataset)
+            folder,
+            algo,
+            dataset,
+            seed,
+            config,
+            summary,
+            read_evals(folder / "evals.csv"),
+            run_setting(config, dataset),
+            read_reevaluation(folder, warnings) if summary else None,
         )
         key = (algo, dataset, seed, run.setting)
         if key in found:
@@ -301,9 +345,9 @@ class Cell:
 
 
 def dataset_cell(runs: list[Run], algo: str, dataset: str, metric: str) -> Cell:
-    """mean ± population std of `<metric>_score` over the finished seeds of (algo, dataset)."""
+    """mean ± population std of `metric` (`score_of`) over the finished seeds of (algo, dataset) that have it."""
     mine = [r for r in runs if r.algo == algo and r.dataset == dataset]
-    scores = np.array([float(r.summary[f"{metric}_score"]) for r in mine if r.finished])
+    scores = np.array([s for r in mine if (s := score_of(r, metric)) is not None])
     cell = Cell(n=len(scores), unfinished=sum(not r.finished for r in mine), datasets=(dataset,))
     if len(scores):
         cell.mean, cell.std = float(scores.mean()), float(scores.std(ddof=0))
@@ -791,13 +835,17 @@ class Scores:
     left_out: list  # runs beyond the lowest common number of seeds
 
     def matrix(self, metric: str, scale: float) -> np.ndarray:
-        return np.array([[float(r.summary[f"{metric}_score"]) / scale for r in row] for row in self.runs])
+        return np.array([[score_of(r, metric) / scale for r in row] for row in self.runs])
 
 
-def benchmark_scores(runs, algo, datasets) -> Optional[Scores]:
-    """`algo`'s finished runs on those of `datasets` it has, the same (lowest) seeds on each."""
+def benchmark_scores(runs, algo, datasets, metric: str = "final") -> Optional[Scores]:
+    """`algo`'s finished runs on those of `datasets` it has (those with a `metric` score), the same
+    (lowest) seeds on each."""
     by_dataset = {
-        d: sorted((r for r in runs if r.algo == algo and r.dataset == d and r.finished), key=lambda r: r.seed)
+        d: sorted(
+            (r for r in runs if r.algo == algo and r.dataset == d and score_of(r, metric) is not None),
+            key=lambda r: r.seed,
+        )
         for d in datasets
     }
     by_dataset = {d: rs for d, rs in by_dataset.items() if rs}
@@ -890,6 +938,37 @@ def iqm(scores: np.ndarray) -> np.ndarray:
     return iqm_per_step(scores[..., None])
 
 
+def reevaluation_coverage(scored: dict) -> str:
+    """Which runs the re-evaluated statistics are over, and on how many fresh episodes."""
+    parts = []
+    for a, sc in scored.items():
+        episodes = sorted({int(r.reevaluated["episodes"]) for row in sc.runs for r in row})
+        parts.append(
+            f"{a.upper()} {count(len(sc.datasets), 'dataset')} × {count(len(sc.runs), 'seed')} "
+            f"({' or '.join(map(str, episodes))} episodes each)"
+        )
+    return (
+        "Over the runs whose policy_best.pt was re-evaluated (the evaluate_policy_best_*.json with the most "
+        "episodes), the same seeds on each dataset: " + "; ".join(parts) + "."
+    )
+
+
+def selection_bias(runs, algos, title: str, unit: str, scale: float) -> str:
+    """How far "best during training" drops when its policy plays fresh episodes: best_score minus the
+    re-evaluated mean, over every run of `runs` (those with a re-evaluation), overall and per method.
+    The best of several evaluations, picked on the very episodes it reports, is biased upward."""
+    drops = {
+        a: [(r.summary["best_score"] - score_of(r, "reevaluated")) / scale for r in runs if r.algo == a] for a in algos
+    }
+    drops = {a: d for a, d in drops.items() if d}
+    every = [d for ds in drops.values() for d in ds]
+    return (
+        f'Selection bias on {title}: "best during training" drops by {np.mean(every):.2f} ({unit}) when its '
+        f"policy plays fresh episodes (best − re-evaluated, mean over the {count(len(every), 'run')} that have "
+        "both; " + ", ".join(f"{a.upper()} {np.mean(d):.2f} over {len(d)}" for a, d in drops.items()) + ")."
+    )
+
+
 def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[list[str], list[Path]]:
     """The report's "Aggregate statistics" markdown and the PNGs it shows."""
     import matplotlib
@@ -940,13 +1019,23 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
         bootstrapped = [a for a, sc in per_algo.items() if len(sc.runs) >= 2]
         budgets = method_budgets([r for sc in per_algo.values() for row in sc.runs for r in row], per_algo)
         cost_only = budget_line(budgets)[1] if budgets else set()
+        reevaluated = [r for r in runs if r.dataset in datasets and score_of(r, "reevaluated") is not None]
 
-        for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
-            matrices = {a: sc.matrix(metric, scale) for a, sc in per_algo.items()}
-            points, cis = intervals({a: matrices[a] for a in bootstrapped}, aggregate)
+        for metric, heading in METRICS.items():
+            if metric == "reevaluated" and not reevaluated:
+                continue  # no run of this benchmark was re-evaluated: the report as without the files
+            scored = per_algo  # the runs with a `metric` score: all finished ones, or those re-evaluated
+            if metric == "reevaluated":
+                scored = {a: sc for a in per_algo if (sc := benchmark_scores(runs, a, datasets, metric)) is not None}
+            matrices = {a: sc.matrix(metric, scale) for a, sc in scored.items()}
+            points, cis = intervals({a: matrices[a] for a in scored if len(scored[a].runs) >= 2}, aggregate)
             md += [
-                f"**{heading.capitalize()}** ({unit}; 95% CIs)",
+                f"**{heading[0].upper() + heading[1:]}** ({unit}; 95% CIs)",
                 "",
+            ]
+            if metric == "reevaluated":
+                md += [reevaluation_coverage(scored), ""]
+            md += [
                 "| Method | " + " | ".join(AGGREGATES) + " |",
                 "|---|" + "---|" * len(AGGREGATES),
             ]
@@ -962,18 +1051,23 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             # probability of improvement, each pair on the datasets both ran
             pairs, pair_datasets, sentences, notes = {}, {}, [], []
             for x, y in COMPARISONS:
-                if x not in per_algo or y not in per_algo:
+                if x not in scored or y not in scored:
                     continue
-                common = [d for d in per_algo[x].datasets if d in per_algo[y].datasets]
-                only = sorted(set(per_algo[x].datasets) ^ set(per_algo[y].datasets))
+                common = [d for d in scored[x].datasets if d in scored[y].datasets]
+                only = sorted(set(scored[x].datasets) ^ set(scored[y].datasets))
                 if only:
                     notes.append(
                         f"{x.upper()} vs {y.upper()} leaves out "
-                        f"{', '.join(f'`{d}`' for d in only)} (run by one of them only)"
+                        f"{', '.join(f'`{d}`' for d in only)} "
+                        + (
+                            "(re-evaluated for one of them only)"
+                            if metric == "reevaluated"
+                            else "(run by one of them only)"
+                        )
                     )
                 if not common:
                     continue
-                sx, sy = benchmark_scores(runs, x, common), benchmark_scores(runs, y, common)
+                sx, sy = benchmark_scores(runs, x, common, metric), benchmark_scores(runs, y, common, metric)
                 pairs[f"{x.upper()},{y.upper()}"] = (
                     sx.matrix(metric, scale),
                     sy.matrix(metric, scale),
@@ -1004,6 +1098,8 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                 md.append("")
             md += [f"- {n}" for n in notes] + ([""] if notes else [])
             md += sentences + ([""] if sentences else [])
+            if metric == "reevaluated":
+                md += [selection_bias(reevaluated, algos, title, unit, scale), ""]
 
             # plots: interval estimates, probability of improvement, performance profiles
             if points:
@@ -1580,6 +1676,7 @@ def main(args: Args) -> str:
     )
     out.mkdir(parents=True, exist_ok=True)
     finished = sum(r.finished for r in runs)
+    reevaluated = any(score_of(r, "reevaluated") is not None for r in runs)
     md = [
         f"# Results of `{root}`",
         "",
@@ -1594,14 +1691,25 @@ def main(args: Args) -> str:
             f"{'is' if len(ablation_runs) == 1 else 'are'} not in these tables (section Ablations)."
             if ablation_runs
             else ""
+        )
+        + (
+            " Best, re-evaluated on fresh episodes: the policy saved at the best evaluation during training "
+            "(policy_best.pt) played again on episodes no training evaluation used (the run's "
+            "evaluate_policy_best_*.json with the most episodes); its `(n=k)` counts the runs re-evaluated."
+            if reevaluated
+            else ""
         ),
         "",
     ]
     csv_rows = []
     if not algos:
         md.append("No runs found.")
-    for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
+    for metric, heading in METRICS.items():
+        if metric == "reevaluated" and not reevaluated:
+            continue  # no policy_best.pt re-evaluated: the report as without the files
         for table in build_tables(runs, algos, metric) if algos else []:
+            if metric == "reevaluated" and all(c.mean is None for _, cells, _ in table.rows for c in cells.values()):
+                continue
             md += [
                 f"## {table.title} — {heading}",
                 "",
