@@ -11,6 +11,8 @@ import dataclasses
 import json
 import math
 import os
+import pickle
+import re
 import signal
 import sys
 import time
@@ -101,6 +103,10 @@ class Args:
     named before the seed as benchmark.sh names it: __dense, __top5, __k5, __k20-noreturn, __frac10, ...)"""
     resume: bool = False
     """continue the run in `run_dir` from its last checkpoint"""
+    evaluate: Optional[str] = None
+    """train nothing: play this policy file (a run folder: its policy_final.pt) for --eval-episodes episodes"""
+    eval_seed: Optional[int] = None
+    """first episode seed of --evaluate (default: 10_000 x the run's seed + 5_000, never played in training)"""
     track: bool = False
     """log to Weights & Biases (WANDB_MODE is respected)"""
     wandb_project: str = "sparse-dt-vs-fbc"
@@ -364,6 +370,109 @@ def save_atomic(path: Path, write) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def load_plain(path: Path, device):
+    """torch.load of tensors, numbers, strings and containers of them only (weights_only=True): a file
+    carrying any other pickled object is refused before that object is built, as building it can run code."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as err:
+        found = re.search(r"GLOBAL (\S+)", str(err))
+        sys.exit(
+            f"error: {path} holds a pickled Python object ({found[1] if found else 'not a tensor'}), not loaded "
+            "since loading it can run code; a checkpoint of an older version must be resumed with that version"
+        )
+    except (RuntimeError, EOFError, OSError) as err:  # truncated, or not a torch file
+        sys.exit(f"error: {path} is not a complete torch file ({str(err).split('.')[0] or type(err).__name__})")
+
+
+def save_policy(path: Path, actor, config, evaluation) -> None:
+    """A policy file: the actor's weights and buffers (state normalization, action box), what rebuilds it,
+    the run's config and the evaluation that chose it, all tensors, numbers and strings: no critics."""
+    policy = {
+        "algo": config["algo"],
+        "obs_dim": actor.net[0].in_features,
+        "act_dim": actor.net[-1].out_features // 2,
+        "config": config,
+        "evaluation": evaluation,
+        "actor": {name: value.detach().cpu() for name, value in actor.state_dict().items()},
+    }
+    save_atomic(path, lambda p: torch.save(policy, p))
+
+
+def load_policy(path: Path, device):
+    """(actor, policy dict) of a file `save_policy` wrote for this algorithm; anything else exits with one line."""
+    algo = Path(__file__).stem
+    policy = load_plain(path, device)
+    if isinstance(policy, dict) and policy.get("algo", algo) != algo:
+        sys.exit(f"error: {path} is a policy of {policy['algo']}: evaluate it with algos/{policy['algo']}.py")
+    try:
+        obs_dim, act_dim, config = policy["obs_dim"], policy["act_dim"], policy["config"]
+        placeholders = np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim)  # buffers, loaded below
+        actor = Actor(obs_dim, act_dim, config["actor_hidden_dims"], *placeholders)
+        actor.load_state_dict(policy["actor"])
+    except (KeyError, TypeError, IndexError, RuntimeError):
+        sys.exit(f"error: {path} is not a policy file of {algo}.py (a run's policy_best.pt or policy_final.pt)")
+    return actor.to(device), policy
+
+
+# --evaluate's default seeds, 10_000 x seed + 5_000 + i: the training evaluations play 10_000 x seed + i, i < 5_000
+FRESH_SEED_OFFSET = 5_000
+
+
+def evaluate_saved_policy(args: Args) -> dict:
+    """--evaluate: play a policy file's deterministic actor as the training evaluations do, for --eval-episodes episodes
+    from --eval-seed on, and write their returns and scores to evaluate_<policy>_<seed>.json beside it."""
+    if args.resume:
+        sys.exit("error: --evaluate plays a saved policy and --resume continues a training run: pass one of them")
+    path = Path(args.evaluate)
+    path = path / "policy_final.pt" if path.is_dir() else path
+    if not path.is_file():
+        sys.exit(f"error: no policy file {path}")
+    if args.eval_episodes < 1:
+        sys.exit(f"error: --eval-episodes must be at least 1, got {args.eval_episodes}")
+    device = torch.device(args.device)
+    actor, policy = load_policy(path, device)
+    config = policy["config"]
+    # the env and the score's scale come from the dataset: the run's own unless --dataset names another
+    dataset, env = (config["dataset"], config["env"]) if args.dataset == Args.dataset else (args.dataset, None)
+    data = common.load_dataset(dataset, env=args.env or env, reward=config["reward"])
+    if (policy["obs_dim"], policy["act_dim"]) != (data.obs_dim, data.act_dim):
+        sys.exit(
+            f"error: {path} acts on {policy['obs_dim']}-dim states with {policy['act_dim']}-dim actions; "
+            f"{data.name}'s env has {data.obs_dim}-dim states and {data.act_dim}-dim actions"
+        )
+    seed = 10_000 * config["seed"] + FRESH_SEED_OFFSET if args.eval_seed is None else args.eval_seed
+    if args.eval_seed is None and args.eval_episodes > FRESH_SEED_OFFSET:
+        sys.exit(f"error: over {FRESH_SEED_OFFSET} episodes reach the next seed's training seeds: pass --eval-seed")
+
+    envs = data.make_envs(min(args.eval_envs, args.eval_episodes), args.eval_workers, args.capture_video)
+    returns, scores = evaluate(actor, envs, data, args.eval_episodes, seed, device)
+    name = f"evaluate_{path.stem}_{seed}"
+    if args.capture_video:
+        envs.save_video(path.parent / "videos" / f"{name}.mp4")
+    envs.close()
+    result = {
+        "policy": path.name,
+        "algo": policy["algo"],
+        "dataset": data.name,
+        "score_name": data.score_name,
+        "episodes": args.eval_episodes,
+        "eval_seed": seed,
+        "seed_offset": seed - 10_000 * config["seed"],  # from the training evaluations' first seed
+        "seeds": list(range(seed, seed + args.eval_episodes)),
+        "returns": returns.tolist(),
+        "scores": scores.tolist(),
+        "mean": float(scores.mean()),
+        "std": float(scores.std()),
+        "return_mean": float(returns.mean()),
+        "chosen_by": policy["evaluation"],  # the training evaluation after which the policy was saved
+    }
+    out = path.parent / f"{name}.json"
+    save_atomic(out, lambda p: p.write_text(json.dumps(result, indent=2)))
+    print(f"score {result['mean']:.3f} ± {result['std']:.3f} on {args.eval_episodes} episodes -> {out}")
+    return result
+
+
 class Stopped(Exception):
     """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
@@ -392,6 +501,8 @@ def main(args: Args):
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     device = torch.device(args.device)
+    if args.evaluate is not None:
+        return evaluate_saved_policy(args)
 
     # Data: sparse-reward transitions (common.py) -> normalized tensors on the device
     data = common.load_dataset(
@@ -436,7 +547,7 @@ def main(args: Args):
     start_epoch, evals, clock = 0, [], {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
     wandb_id = None
     if args.resume and checkpoint_path.exists():
-        ckpt = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        ckpt = load_plain(checkpoint_path, device)
         agent.load_state_dict(ckpt["agent"])
         generator.set_state(ckpt["generator"].cpu())
         start_epoch, evals, clock, wandb_id = ckpt["epoch"], ckpt["evals"], ckpt["clock"], ckpt["wandb_id"]
@@ -465,9 +576,11 @@ def main(args: Args):
     def wall_s():  # seconds of training and evaluation, summed over resumed sessions
         return wall_before + time.perf_counter() - started
 
+    train_eval_seed = 10_000 * args.seed  # every training evaluation plays seeds train_eval_seed + 0, 1, ...
+
     def log_eval(epoch, num_episodes):
         t0 = time.perf_counter()
-        returns, scores = evaluate(agent.actor, envs, data, num_episodes, seed=10_000 * args.seed, device=device)
+        returns, scores = evaluate(agent.actor, envs, data, num_episodes, seed=train_eval_seed, device=device)
         video = (
             envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
         )
@@ -476,9 +589,9 @@ def main(args: Args):
             "epoch": epoch,
             "step": epoch * args.steps_per_epoch,
             "wall_s": round(wall_s(), 3),
-            "return_mean": returns.mean(),
-            "return_std": returns.std(),
-            "score": scores.mean(),
+            "return_mean": float(returns.mean()),  # plain floats: the checkpoint loads with weights_only=True
+            "return_std": float(returns.std()),
+            "score": float(scores.mean()),
         }
         evals.append(row)
         if args.track:
@@ -530,11 +643,19 @@ def main(args: Args):
             )
 
         if epoch % args.eval_every == 0 or epoch == args.epochs:
-            row = log_eval(epoch, args.final_eval_episodes if epoch == args.epochs else args.eval_episodes)
+            num_episodes = args.final_eval_episodes if epoch == args.epochs else args.eval_episodes
+            row = log_eval(epoch, num_episodes)
             bar.write(
                 f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}"
             )
             save_atomic(run_dir / "evals.csv", write_evals)
+            if row["score"] > max((r["score"] for r in evals[:-1]), default=-np.inf):  # the summary's best_score
+                save_policy(
+                    run_dir / "policy_best.pt",
+                    agent.actor,
+                    config,
+                    {**row, "episodes": num_episodes, "seed": train_eval_seed},
+                )
         # every epoch, not only at evaluations: a run stopped by its cluster loses at most one epoch
         clock["wall_s"] = wall_s()
         ckpt = {
@@ -548,6 +669,12 @@ def main(args: Args):
         save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
     bar.close()
     envs.close()
+    save_policy(
+        run_dir / "policy_final.pt",
+        agent.actor,
+        config,
+        {**evals[-1], "episodes": args.final_eval_episodes, "seed": train_eval_seed},
+    )
 
     summary = {
         "algo": algo,

@@ -8,6 +8,8 @@ return is in the top `top_percent`% of final returns (FBC's filter, `diff algos/
 import csv
 import json
 import os
+import pickle
+import re
 import signal
 import sys
 import time
@@ -104,6 +106,10 @@ class Args:
     named before the seed as benchmark.sh names it: __dense, __top5, __k5, __k20-noreturn, __frac10, ...)"""
     resume: bool = False
     """continue the run in `run_dir` from its last checkpoint"""
+    evaluate: Optional[str] = None
+    """train nothing: play this policy file (a run folder: its policy_final.pt) for --eval-episodes episodes"""
+    eval_seed: Optional[int] = None
+    """first episode seed of --evaluate (default: 10_000 x the run's seed + 5_000, never played in training)"""
     track: bool = False
     """log to Weights & Biases (WANDB_MODE is respected)"""
     wandb_project: str = "sparse-dt-vs-fbc"
@@ -353,6 +359,146 @@ def save_atomic(path: Path, write) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def load_plain(path: Path, device):
+    """torch.load of tensors, numbers, strings and containers of them only (weights_only=True): a file
+    carrying any other pickled object is refused before that object is built, as building it can run code."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as err:
+        found = re.search(r"GLOBAL (\S+)", str(err))
+        sys.exit(
+            f"error: {path} holds a pickled Python object ({found[1] if found else 'not a tensor'}), not loaded "
+            "since loading it can run code; a checkpoint of an older version must be resumed with that version"
+        )
+    except (RuntimeError, EOFError, OSError) as err:  # truncated, or not a torch file
+        sys.exit(f"error: {path} is not a complete torch file ({str(err).split('.')[0] or type(err).__name__})")
+
+
+def save_policy(path: Path, model, config, evaluation) -> None:
+    """A policy file: the model's weights and buffers (state normalization, action box, timestep clamp), what
+    rebuilds it, the run's config (K, rtg scale, targets) and the evaluation that chose it, all tensors,
+    numbers and strings: no optimizer state."""
+    policy = {
+        "algo": config["algo"],
+        "obs_dim": model.embed_state.in_features,
+        "act_dim": model.predict_action.out_features,
+        "config": config,
+        "evaluation": evaluation,
+        "model": {name: value.detach().cpu() for name, value in model.state_dict().items()},
+    }
+    save_atomic(path, lambda p: torch.save(policy, p))
+
+
+def load_policy(path: Path, device):
+    """(model, policy dict) of a file `save_policy` wrote for this algorithm; anything else exits with one line."""
+    algo = Path(__file__).stem
+    policy = load_plain(path, device)
+    if isinstance(policy, dict) and policy.get("algo", algo) != algo:
+        sys.exit(f"error: {path} is a policy of {policy['algo']}: evaluate it with algos/{policy['algo']}.py")
+    try:
+        obs_dim, act_dim, c = policy["obs_dim"], policy["act_dim"], policy["config"]
+        placeholders = np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim)  # buffers, loaded below
+        model = DecisionTransformer(
+            obs_dim,
+            act_dim,
+            c["embed_dim"],
+            c["num_layers"],
+            c["num_heads"],
+            c["dropout"],
+            c["max_ep_len"],
+            c["last_timestep"],
+            *placeholders,
+            c["condition_on_return"],
+        )
+        model.load_state_dict(policy["model"])
+    except (KeyError, TypeError, IndexError, RuntimeError):
+        sys.exit(f"error: {path} is not a policy file of {algo}.py (a run's policy_best.pt or policy_final.pt)")
+    return model.to(device), policy
+
+
+# --evaluate's default seeds, 10_000 x seed + 5_000 + i: the training evaluations play 10_000 x seed + i, i < 5_000
+FRESH_SEED_OFFSET = 5_000
+
+
+def evaluate_saved_policy(args: Args) -> dict:
+    """--evaluate: play a policy file's model as the training evaluations do, for --eval-episodes episodes
+    from --eval-seed on, conditioned on each --target-return (default: the run's), and write their returns
+    and scores to evaluate_<policy>_<seed>.json beside it (the first target's at the top)."""
+    if args.resume:
+        sys.exit("error: --evaluate plays a saved policy and --resume continues a training run: pass one of them")
+    path = Path(args.evaluate)
+    path = path / "policy_final.pt" if path.is_dir() else path
+    if not path.is_file():
+        sys.exit(f"error: no policy file {path}")
+    if args.eval_episodes < 1:
+        sys.exit(f"error: --eval-episodes must be at least 1, got {args.eval_episodes}")
+    device = torch.device(args.device)
+    model, policy = load_policy(path, device)
+    config = policy["config"]
+    # the env and the score's scale come from the dataset: the run's own unless --dataset names another
+    dataset, env = (config["dataset"], config["env"]) if args.dataset == Args.dataset else (args.dataset, None)
+    data = common.load_dataset(dataset, env=args.env or env, reward=config["reward"])
+    if (policy["obs_dim"], policy["act_dim"]) != (data.obs_dim, data.act_dim):
+        sys.exit(
+            f"error: {path} acts on {policy['obs_dim']}-dim states with {policy['act_dim']}-dim actions; "
+            f"{data.name}'s env has {data.obs_dim}-dim states and {data.act_dim}-dim actions"
+        )
+    seed = 10_000 * config["seed"] + FRESH_SEED_OFFSET if args.eval_seed is None else args.eval_seed
+    if args.eval_seed is None and args.eval_episodes > FRESH_SEED_OFFSET:
+        sys.exit(f"error: over {FRESH_SEED_OFFSET} episodes reach the next seed's training seeds: pass --eval-seed")
+    targets = list(args.target_return or config["target_return"])
+
+    envs = data.make_envs(min(args.eval_envs, args.eval_episodes), args.eval_workers, args.capture_video)
+    results = [
+        evaluate(
+            model,
+            envs,
+            data,
+            args.eval_episodes,
+            seed,
+            target,
+            config["rtg_scale"],
+            config["context_len"],
+            device,
+            config["precision"],
+        )
+        for target in targets
+    ]
+    name = f"evaluate_{path.stem}_{seed}"
+    if args.capture_video:
+        envs.save_video(path.parent / "videos" / f"{name}.mp4")
+    envs.close()
+    per_target = [
+        {
+            "target_return": t,
+            "returns": r.tolist(),
+            "scores": s.tolist(),
+            "mean": float(s.mean()),
+            "std": float(s.std()),
+        }
+        for t, (r, s) in zip(targets, results)
+    ]
+    returns, scores = results[0]
+    result = {
+        "policy": path.name,
+        "algo": policy["algo"],
+        "dataset": data.name,
+        "score_name": data.score_name,
+        "episodes": args.eval_episodes,
+        "eval_seed": seed,
+        "seed_offset": seed - 10_000 * config["seed"],  # from the training evaluations' first seed
+        "seeds": list(range(seed, seed + args.eval_episodes)),
+        **per_target[0],
+        "return_mean": float(returns.mean()),
+        "per_target": per_target,
+        "chosen_by": policy["evaluation"],  # the training evaluation after which the policy was saved
+    }
+    out = path.parent / f"{name}.json"
+    save_atomic(out, lambda p: p.write_text(json.dumps(result, indent=2)))
+    print(f"score {result['mean']:.3f} ± {result['std']:.3f} on {args.eval_episodes} episodes -> {out}")
+    return result
+
+
 class Stopped(Exception):
     """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
@@ -371,6 +517,8 @@ def main(args: Args):
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     device = torch.device(args.device)
+    if args.evaluate is not None:
+        return evaluate_saved_policy(args)
 
     if args.context_len is not None and args.context_len < 1:
         raise common.DatasetError(f"--context-len must be at least 1, got {args.context_len}")
@@ -446,7 +594,7 @@ def main(args: Args):
     start_epoch, evals, clock = 0, [], {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
     wandb_id = None
     if args.resume and checkpoint_path.exists():
-        ckpt = torch.load(checkpoint_path, map_location=device, weights_only=False)
+        ckpt = load_plain(checkpoint_path, device)
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
@@ -488,10 +636,12 @@ def main(args: Args):
         [f"{key}@{target:g}" for target in targets for key in ("return_mean", "score")] if len(targets) > 1 else []
     )
 
+    train_eval_seed = 10_000 * args.seed  # every training evaluation plays seeds train_eval_seed + 0, 1, ...
+
     def log_eval(epoch, num_episodes):
         t0 = time.perf_counter()
         results = [
-            evaluate(model, envs, data, num_episodes, 10_000 * args.seed, target, rtg_scale, K, device, args.precision)
+            evaluate(model, envs, data, num_episodes, train_eval_seed, target, rtg_scale, K, device, args.precision)
             for target in targets
         ]
         video = (
@@ -503,13 +653,13 @@ def main(args: Args):
             "epoch": epoch,
             "step": epoch * args.steps_per_epoch,
             "wall_s": round(wall_s(), 3),
-            "return_mean": returns.mean(),
-            "return_std": returns.std(),
-            "score": scores.mean(),
+            "return_mean": float(returns.mean()),  # plain floats: the checkpoint loads with weights_only=True
+            "return_std": float(returns.std()),
+            "score": float(scores.mean()),
         }
         if per_target:
             for target, (returns, scores) in zip(targets, results):
-                row[f"return_mean@{target:g}"], row[f"score@{target:g}"] = returns.mean(), scores.mean()
+                row[f"return_mean@{target:g}"], row[f"score@{target:g}"] = float(returns.mean()), float(scores.mean())
         evals.append(row)
         if args.track:
             if video:
@@ -573,11 +723,19 @@ def main(args: Args):
             )
 
         if epoch % args.eval_every == 0 or epoch == args.epochs:
-            row = log_eval(epoch, args.final_eval_episodes if epoch == args.epochs else args.eval_episodes)
+            num_episodes = args.final_eval_episodes if epoch == args.epochs else args.eval_episodes
+            row = log_eval(epoch, num_episodes)
             bar.write(
                 f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}"
             )
             save_atomic(run_dir / "evals.csv", write_evals)
+            if row["score"] > max((r["score"] for r in evals[:-1]), default=-np.inf):  # the summary's best_score
+                save_policy(
+                    run_dir / "policy_best.pt",
+                    model,
+                    config,
+                    {**row, "episodes": num_episodes, "seed": train_eval_seed},
+                )
         # every epoch, not only at evaluations: a run stopped by its cluster loses at most one epoch
         clock["wall_s"] = wall_s()
         ckpt = {
@@ -595,6 +753,12 @@ def main(args: Args):
         save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
     bar.close()
     envs.close()
+    save_policy(
+        run_dir / "policy_final.pt",
+        model,
+        config,
+        {**evals[-1], "episodes": args.final_eval_episodes, "seed": train_eval_seed},
+    )
 
     summary = {
         "algo": algo,

@@ -1,0 +1,180 @@
+"""Policy files (policy_best.pt, policy_final.pt) and loading that runs no code, for every script: what a
+run leaves, that the checkpoint and the policies load with weights_only=True, and that a file carrying a
+pickled object is refused with one error line before anything in it runs."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import bc
+import cql
+import dt
+import fbc
+import fdt
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULES = {"bc": bc, "fbc": fbc, "cql": cql, "dt": dt, "fdt": fdt}
+SCRIPTS = list(MODULES)
+# each script's network, small: a run of 3 epochs with an evaluation after each takes seconds
+TINY = {
+    "bc": dict(steps_per_epoch=5, batch_size=16, hidden_dim=32),
+    "fbc": dict(steps_per_epoch=5, batch_size=16, hidden_dim=32),
+    "cql": dict(steps_per_epoch=3, batch_size=32, actor_hidden_dims=(32, 32), critic_hidden_dims=(32, 32)),
+    "dt": dict(steps_per_epoch=3, batch_size=8, embed_dim=32, num_layers=1, context_len=5),
+    "fdt": dict(steps_per_epoch=3, batch_size=8, embed_dim=32, num_layers=1, context_len=5),
+}
+# where each checkpoint keeps the weights that act
+ACTOR_IN_CHECKPOINT = {
+    "bc": lambda c: c["actor"],
+    "fbc": lambda c: c["actor"],
+    "cql": lambda c: c["agent"]["actor"],
+    "dt": lambda c: c["model"],
+    "fdt": lambda c: c["model"],
+}
+WEIGHTS_KEY = {"bc": "actor", "fbc": "actor", "cql": "actor", "dt": "model", "fdt": "model"}
+
+
+def tiny_args(script, dataset, run_dir, **overrides):
+    fields = dict(
+        dataset=str(dataset),
+        run_dir=str(run_dir),
+        device="cpu",
+        epochs=3,
+        eval_every=1,
+        eval_episodes=2,
+        final_eval_episodes=3,
+        eval_envs=2,
+        eval_workers=0,
+        **TINY[script],
+    )
+    return MODULES[script].Args(**(fields | overrides))
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One intra-op thread: on busy shared cores, more make these tiny ops many times slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, d4rl_file):
+    """script -> the folder of a finished tiny run of it on the Hopper fixture (made once per module)."""
+    root, runs = tmp_path_factory.mktemp("trained"), {}
+
+    def get(script):
+        if script not in runs:
+            MODULES[script].main(tiny_args(script, d4rl_file, root / script))
+            runs[script] = root / script
+        return runs[script]
+
+    return get
+
+
+def read_scores(run_dir):
+    with open(Path(run_dir) / "evals.csv") as f:
+        return [float(row["score"]) for row in csv.DictReader(f)]
+
+
+def is_plain(value):
+    """Tensors, numbers, strings, None and lists/tuples/dicts of them only."""
+    if isinstance(value, dict):
+        return all(isinstance(k, str) and is_plain(v) for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return all(is_plain(v) for v in value)
+    return value is None or type(value) in (bool, int, float, str, torch.Tensor)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_run_leaves_best_and_final_policies_that_load_with_weights_only(script, trained):
+    run = trained(script)
+    summary = json.loads((run / "summary.json").read_text())
+    scores = read_scores(run)
+    best = torch.load(run / "policy_best.pt", weights_only=True)
+    final = torch.load(run / "policy_final.pt", weights_only=True)
+    checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert is_plain(best) and is_plain(final)
+    assert all(type(v) in (int, float) for row in checkpoint["evals"] for v in row.values())  # no numpy floats
+    assert best["algo"] == final["algo"] == script
+    # best: the first evaluation with the summary's best score; final: the last one
+    assert best["evaluation"]["score"] == summary["best_score"] == max(scores)
+    assert best["evaluation"]["epoch"] == scores.index(max(scores)) + 1
+    assert final["evaluation"]["score"] == summary["final_score"] == scores[-1]
+    assert final["evaluation"]["episodes"] == 3 and final["evaluation"]["seed"] == 0
+    # the final policy acts with the run's last weights; nothing but the actor (no optimizer, no critics)
+    last = ACTOR_IN_CHECKPOINT[script](checkpoint)
+    weights = final[WEIGHTS_KEY[script]]
+    assert weights.keys() == last.keys() and all(torch.equal(weights[k], last[k]) for k in last)
+    assert all(v.dtype in (torch.float32, torch.int64) for v in weights.values())
+    assert not any("optimizer" in key or "critic" in key for key in final)
+    assert (final["obs_dim"], final["act_dim"]) == (11, 3)
+    assert not list(run.glob("*.tmp"))
+
+
+def test_a_dt_policy_file_is_small(trained):
+    """Only what acting needs: at the paper's sizes (embedding 128, 3 blocks) about 3 MB, a third of the
+    checkpoint (which adds AdamW's two moments per weight)."""
+    run = trained("dt")
+    policy = torch.load(run / "policy_final.pt", weights_only=True)
+    saved = sum(v.numel() for v in policy["model"].values())
+    model, _ = dt.load_policy(run / "policy_final.pt", torch.device("cpu"))
+    assert saved == sum(v.numel() for v in model.state_dict().values())
+    paper = dt.DecisionTransformer(11, 3, 128, 3, 1, 0.1, 1000, 999, np.zeros(11), np.ones(11), -np.ones(3), np.ones(3))
+    path = run.parent / "paper_size.pt"
+    dt.save_policy(path, paper, {"algo": "dt"}, {})
+    assert 2.5e6 < path.stat().st_size < 3.5e6
+
+
+class RunsCode:
+    """Unpickling this runs `touch <marker>`: what a malicious checkpoint or policy file would carry."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def run_script(script, *args):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "algos" / f"{script}.py"), *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def assert_one_error_line(result, expected):
+    assert result.returncode == 1, result.stderr[-2000:]
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and expected in errors[0], result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+@pytest.mark.parametrize("kind", ["pickled_code", "older_version"])
+def test_resume_refuses_a_checkpoint_with_pickled_objects(script, kind, trained, d4rl_file, tmp_path):
+    run, marker = tmp_path / "run", tmp_path / "marker"
+    run.mkdir()
+    if kind == "pickled_code":
+        torch.save({"epoch": 1, "evals": [], "payload": RunsCode(marker)}, run / "checkpoint.pt")
+        expected = "posix.system"
+    else:  # what the scripts wrote before their checkpoints were plain: numpy floats in `evals`
+        checkpoint = torch.load(trained(script) / "checkpoint.pt", weights_only=True)
+        checkpoint["evals"] = [{k: np.float64(v) for k, v in row.items()} for row in checkpoint["evals"]]
+        torch.save(checkpoint, run / "checkpoint.pt")
+        expected = "resumed with that version"
+    before = (run / "checkpoint.pt").read_bytes()
+    result = run_script(script, "--dataset", d4rl_file, "--run-dir", run, "--resume", "--device", "cpu",
+                        "--epochs", 3, "--eval-envs", 1, "--eval-workers", 0)  # fmt: skip
+    assert_one_error_line(result, expected)
+    assert not marker.exists()  # nothing in the file ran
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt"] and (run / "checkpoint.pt").read_bytes() == before
