@@ -65,7 +65,7 @@ class Args:
     eval_every: int = 10
     """evaluate every this many epochs (and always after the last)"""
     eval_episodes: int = 50
-    """episodes per evaluation during training"""
+    """episodes per evaluation during training, and of --evaluate"""
     final_eval_episodes: int = 100
     """episodes of the evaluation after the last epoch"""
     eval_envs: int = 50
@@ -80,7 +80,8 @@ class Args:
     resume: bool = False
     """continue the run in `run_dir` from its last checkpoint"""
     evaluate: Optional[str] = None
-    """train nothing: play this policy file (a run folder: its policy_final.pt) for --eval-episodes episodes"""
+    """train nothing: play this policy file (a run folder: its policy_final.pt) for --eval-episodes episodes
+    in the env of its run's dataset (or of --dataset), and write evaluate_<policy>_<seed>.json beside it"""
     eval_seed: Optional[int] = None
     """first episode seed of --evaluate (default: 10_000 x the run's seed + 5_000, never played in training)"""
     track: bool = False
@@ -161,8 +162,8 @@ def load_plain(path: Path, device):
             f"error: {path} holds a pickled Python object ({found[1] if found else 'not a tensor'}), not loaded "
             "since loading it can run code; a checkpoint of an older version must be resumed with that version"
         )
-    except (RuntimeError, EOFError, OSError) as err:  # truncated, or not a torch file
-        sys.exit(f"error: {path} is not a complete torch file ({str(err).split('.')[0] or type(err).__name__})")
+    except (RuntimeError, EOFError, OSError):
+        sys.exit(f"error: {path} is not a complete torch file (truncated, or not written by torch.save)")
 
 
 def save_policy(path: Path, actor, config, evaluation) -> None:

@@ -178,3 +178,148 @@ def test_resume_refuses_a_checkpoint_with_pickled_objects(script, kind, trained,
     assert_one_error_line(result, expected)
     assert not marker.exists()  # nothing in the file ran
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt"] and (run / "checkpoint.pt").read_bytes() == before
+
+
+# ---------------------------------------------------------------------------------------------
+# --evaluate
+# ---------------------------------------------------------------------------------------------
+
+RESULT_KEYS = {"policy", "algo", "dataset", "episodes", "seeds", "returns", "scores", "mean", "std", "eval_seed"}
+
+
+def evaluate_args(script, policy, **overrides):
+    fields = dict(evaluate=str(policy), device="cpu", eval_envs=2, eval_workers=0)
+    return MODULES[script].Args(**(fields | overrides))
+
+
+def folder_state(folder):
+    """name -> (bytes, mtime) of every file under `folder`: what must not change."""
+    return {
+        str(p.relative_to(folder)): (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.rglob("*") if p.is_file()
+    }
+
+
+def training_row(run, epoch):
+    with open(run / "evals.csv") as f:
+        return next(row for row in csv.DictReader(f) if int(row["epoch"]) == epoch)
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_evaluate_on_the_training_seeds_repeats_the_training_evaluation(script, trained):
+    run = trained(script)
+    for name in ("policy_best.pt", "policy_final.pt"):
+        chosen = torch.load(run / name, weights_only=True)["evaluation"]
+        before = folder_state(run)
+        result = MODULES[script].main(
+            evaluate_args(script, run / name, eval_seed=chosen["seed"], eval_episodes=chosen["episodes"])
+        )
+        out = run / f"evaluate_{Path(name).stem}_{chosen['seed']}.json"
+        assert json.loads(out.read_text()) == result and RESULT_KEYS <= set(result)
+        assert folder_state(run) == before | {out.name: folder_state(run)[out.name]}  # nothing else changed
+        assert result["policy"] == name and result["algo"] == script and result["dataset"] == "hopper_tiny"
+        assert result["seeds"] == list(range(chosen["seed"], chosen["seed"] + chosen["episodes"]))
+        assert len(result["returns"]) == len(result["scores"]) == result["episodes"] == chosen["episodes"]
+        # the same episodes as the training evaluation that chose the policy, so the same numbers
+        row = training_row(run, chosen["epoch"])
+        assert result["mean"] == pytest.approx(float(row["score"]), rel=1e-12)
+        assert np.mean(result["returns"]) == pytest.approx(float(row["return_mean"]), rel=1e-12)
+        assert np.std(result["returns"]) == pytest.approx(float(row["return_std"]), rel=1e-9)
+        assert result["std"] == pytest.approx(np.std(result["scores"]))
+
+
+def test_evaluate_defaults_to_fresh_episodes_and_writes_nothing_else(trained):
+    run = trained("bc")
+    before = folder_state(run)
+    result = bc.main(evaluate_args("bc", run, eval_episodes=4))  # a run folder: its final policy
+    out = run / "evaluate_policy_final_5000.json"
+    assert result["policy"] == "policy_final.pt" and json.loads(out.read_text()) == result
+    assert set(folder_state(run)) == set(before) | {out.name}
+    assert all(folder_state(run)[name] == state for name, state in before.items())
+    assert result["eval_seed"] == 5_000 and result["seed_offset"] == 5_000 and result["episodes"] == 4
+    # every training evaluation of every seed s plays 10_000 s + i, i < its episodes (here 3): none of these
+    assert not {seed % 10_000 for seed in result["seeds"]} & set(range(3))
+    assert min(seed % 10_000 for seed in result["seeds"]) == 5_000
+
+
+def test_dt_evaluates_each_target_return_on_the_same_episodes(trained):
+    run = trained("dt")
+    chosen = torch.load(run / "policy_final.pt", weights_only=True)["evaluation"]
+    both = dt.main(evaluate_args("dt", run, eval_seed=0, eval_episodes=3, target_return=(3600.0, 500.0)))
+    assert [t["target_return"] for t in both["per_target"]] == [3600.0, 500.0]
+    assert both["target_return"] == 3600.0 and both["mean"] == pytest.approx(chosen["score"], rel=1e-12)  # the run's
+    alone = dt.main(evaluate_args("dt", run, eval_seed=0, eval_episodes=3, target_return=(500.0,)))
+    assert both["per_target"][1]["returns"] == alone["returns"] and both["per_target"][1]["scores"] == alone["scores"]
+
+
+def test_evaluate_repeats_a_robomimic_training_evaluation_with_workers(robomimic_file, tmp_path):
+    run = tmp_path / "run"
+    bc.main(tiny_args("bc", robomimic_file, run, epochs=1, final_eval_episodes=2, eval_workers=1))
+    result = bc.main(evaluate_args("bc", run, eval_seed=0, eval_episodes=2, eval_workers=1))
+    row = training_row(run, 1)
+    assert result["dataset"] == "lift_tiny" and set(result["scores"]) <= {0.0, 1.0}  # success 0/1
+    assert result["mean"] == float(row["score"]) and np.mean(result["returns"]) == float(row["return_mean"])
+
+
+def test_evaluate_captures_a_video_beside_the_policy(trained, tmp_path):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    (folder / "policy_best.pt").write_bytes((trained("bc") / "policy_best.pt").read_bytes())
+    bc.main(evaluate_args("bc", folder / "policy_best.pt", eval_episodes=1, eval_envs=1, capture_video=True))
+    assert sorted(p.name for p in folder.rglob("*") if p.is_file()) == [
+        "evaluate_policy_best_5000.json",
+        "evaluate_policy_best_5000.mp4",
+        "policy_best.pt",
+    ]
+
+
+# the case -> (what to pass, what the error says); a case on all five scripts is code each file carries
+OTHER_ALGO = {"bc": "fbc", "fbc": "bc", "cql": "bc", "dt": "fdt", "fdt": "dt"}
+BAD_CASES = (
+    [(s, c) for s in SCRIPTS for c in ("pickled_code", "truncated", "other_algo")]
+    + [(s, c) for s in ("bc", "dt") for c in ("missing_file", "missing_folder", "old_run", "sizes", "resume")]
+    + [("cql", "not_a_policy"), ("fdt", "not_a_policy")]
+)
+
+
+@pytest.mark.parametrize("script, case", BAD_CASES)
+def test_evaluate_bad_input_is_one_line_and_writes_nothing(script, case, trained, robomimic_file, tmp_path):
+    folder, marker = tmp_path / "run", tmp_path / "marker"
+    folder.mkdir()
+    policy = folder / "policy_final.pt"
+    own = (trained(script) / "policy_final.pt").read_bytes()
+    extra = []
+    if case == "pickled_code":
+        torch.save({"algo": script, "payload": RunsCode(marker)}, policy)
+        expected = "posix.system"
+    elif case == "truncated":
+        policy.write_bytes(own[: len(own) // 2])
+        expected = "is not a complete torch file"
+    elif case == "other_algo":
+        policy.write_bytes((trained(OTHER_ALGO[script]) / "policy_final.pt").read_bytes())
+        expected = f"is a policy of {OTHER_ALGO[script]}: evaluate it with algos/{OTHER_ALGO[script]}.py"
+    elif case == "missing_file":
+        policy = folder / "policy_bset.pt"
+        expected = "no policy file"
+    elif case == "missing_folder":
+        policy = tmp_path / "no_such_run"
+        expected = "no policy file"
+    elif case == "old_run":  # a run folder of before policy files: no policy_final.pt
+        (folder / "checkpoint.pt").write_bytes((trained(script) / "checkpoint.pt").read_bytes())
+        policy = folder
+        expected = "no policy file"
+    elif case == "sizes":  # a Hopper policy (11-dim states, 3-dim actions) in robosuite's Lift
+        policy.write_bytes(own)
+        extra = ["--dataset", robomimic_file]
+        expected = "acts on 11-dim states with 3-dim actions"
+    elif case == "resume":
+        policy.write_bytes(own)
+        extra = ["--resume"]
+        expected = "--evaluate plays a saved policy and --resume continues a training run"
+    else:  # not_a_policy: the run's checkpoint
+        policy.write_bytes((trained(script) / "checkpoint.pt").read_bytes())
+        expected = "is not a policy file of"
+    before = folder_state(folder)
+    result = run_script(script, "--evaluate", policy, "--device", "cpu", "--eval-workers", 0, *extra)
+    assert_one_error_line(result, expected)
+    assert not marker.exists() and folder_state(folder) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
