@@ -6,6 +6,7 @@
 #   ALGOS="bc fbc" SEEDS="0 1" bash benchmark.sh -- --device cuda --track
 #   DATASETS="/data/hopper_medium_replay.hdf5 lift-mg" bash benchmark.sh --dry-run
 #   bash benchmark.sh --launcher slurm --dry-run       # print the SLURM batch script, submit nothing
+#   bash benchmark.sh --quick --reevaluate-best        # each finished quick run's policy_best.pt, 100 fresh episodes
 #   SBATCH_ARGS="--partition=gpu --gres=gpu:1 --time=04:00:00" JOBS=40 bash benchmark.sh --launcher slurm -- --device cuda
 #
 # Settings (environment variable, or the flag beside it; a flag wins over the variable):
@@ -40,6 +41,11 @@
 #   PYTHON                       interpreter                           (default: python)
 #   OMP_NUM_THREADS              threads per run (default with JOBS > 1: cores / JOBS, each run pinned
 #                                to its own cores; slurm: the task's --cpus-per-task)
+#   REEVALUATE_BEST --reevaluate-best  train nothing: evaluate the policy_best.pt of each finished run of the
+#                                profile (and ALGOS, DATASETS, SEEDS, RUNS) on 100 fresh episodes (the
+#                                script's --evaluate: evaluate_policy_best_<seed>.json in its folder), then
+#                                report; a run re-evaluated on 100 episodes already is skipped, one without
+#                                policy_best.pt (from before policy files) is listed and skipped (local only)
 #             --dry-run          print the commands that would run, run nothing
 #             --no-report        do not run report.py at the end
 #   Everything after `--` is passed to every script, after the profile's flags (so it overrides its
@@ -145,6 +151,7 @@ while [ $# -gt 0 ]; do
         --gpus)      [ $# -ge 2 ] || die "$1 needs a value"; GPUS="$2"; shift 2 ;;
         --sbatch-args) [ $# -ge 2 ] || die "$1 needs a value"; SBATCH_ARGS="$2"; shift 2 ;;
         --quick)     PROFILE=quick; shift ;;
+        --reevaluate-best) REEVALUATE_BEST=1; shift ;;
         --dry-run)   DRY_RUN=1; shift ;;
         --no-report) REPORT=0; shift ;;
         -h|--help)   usage; exit 0 ;;
@@ -183,6 +190,8 @@ esac
 ALGOS="${ALGOS:-$default_algos}" DATASETS="${DATASETS:-$default_datasets}"
 if [ "$QUICK" = 1 ]; then SEEDS="${SEEDS:-$QUICK_SEEDS}" JOBS="${JOBS:-2}"; else SEEDS="${SEEDS:-0 1 2 3 4}"; fi
 LAUNCHER="${LAUNCHER:-local}"
+REEVALUATE_BEST="${REEVALUATE_BEST:-0}"
+[ "$REEVALUATE_BEST" = 1 ] && [ "$LAUNCHER" = slurm ] && die "--reevaluate-best runs on this machine: leave --launcher slurm out"
 case "$LAUNCHER" in
     local) JOBS="${JOBS:-1}" ;;
     slurm) JOBS="${JOBS:-0}"  # 0: no cap on the array's tasks at once
@@ -249,7 +258,7 @@ export PYTHONUNBUFFERED="${PYTHONUNBUFFERED:-1}"  # logs are live, and complete 
 run_in_dir() {  # dir command: run it with its output appended to dir/log.txt, and --resume when dir holds a
                 # checkpoint; a TERM or USR1 to this shell is passed on to the script; returns its status
     local dir="$1" cmd="$2" child="" signalled=0 rc
-    [ -f "$dir/checkpoint.pt" ] && cmd+=" --resume"
+    [ -f "$dir/checkpoint.pt" ] && [[ "$cmd" != *" --evaluate "* ]] && cmd+=" --resume"
     mkdir -p "$dir"
     echo "=== $(date '+%F %T') $(hostname): $cmd" >> "$dir/log.txt"
     trap 'signalled=1; [ -n "$child" ] && kill -TERM "$child" 2>/dev/null' TERM
@@ -265,8 +274,9 @@ run_in_dir() {  # dir command: run it with its output appended to dir/log.txt, a
     return "$rc"
 }
 
-# The run list: the command of each run still to do (run_in_dir adds --resume when it starts)
-declare -a RUN_DIRS=() RUN_CMDS=()
+# The run list: the command of each run still to do (run_in_dir adds --resume when it starts), or with
+# --reevaluate-best the evaluation of each finished run's policy_best.pt still to do
+declare -a RUN_DIRS=() RUN_CMDS=() NO_POLICY=()
 skipped=0
 for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has every method on its first seeds
     for d in "${DATASET_LIST[@]}"; do
@@ -275,6 +285,25 @@ for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has
             while read -r setting setting_flags; do
                 run_dir="$RUNS/${algo}__${name}__s${seed}"
                 [ "$setting" = - ] || run_dir="$RUNS/${algo}__${name}__${setting}__s${seed}"
+                if [ "$REEVALUATE_BEST" = 1 ]; then
+                    if [ ! -f "$run_dir/summary.json" ]; then
+                        echo "# skip $run_dir (not finished: no summary.json)"
+                    elif [ ! -f "$run_dir/policy_best.pt" ]; then
+                        echo "# skip $run_dir (no policy_best.pt: a run from before policy files)"
+                        NO_POLICY+=("$run_dir")
+                    elif grep -qs '^  "episodes": 100,$' "$run_dir"/evaluate_policy_best_*.json; then
+                        echo "# skip $run_dir (re-evaluated already: $(grep -ls '^  "episodes": 100,$' "$run_dir"/evaluate_policy_best_*.json | head -n 1))"
+                    else
+                        cmd=("$PYTHON" "$HERE/algos/$algo.py" --evaluate "$run_dir/policy_best.pt" --eval-episodes 100)
+                        cmd+=(${EXTRA[@]+"${EXTRA[@]}"})
+                        RUN_DIRS+=("$run_dir")
+                        cmd="$(printf '%q ' "${cmd[@]}")"
+                        RUN_CMDS+=("${cmd% }")
+                        continue
+                    fi
+                    skipped=$((skipped + 1))
+                    continue
+                fi
                 if [ -f "$run_dir/summary.json" ]; then
                     echo "# skip $run_dir (finished: summary.json exists)"
                     skipped=$((skipped + 1))
@@ -395,11 +424,16 @@ if [ "$LAUNCHER" = slurm ]; then
 fi
 total=${#RUN_CMDS[@]}
 
+what="finished"; [ "$REEVALUATE_BEST" = 1 ] && what="skipped (unfinished, re-evaluated already, or no policy_best.pt)"
+if [ ${#NO_POLICY[@]} -gt 0 ]; then
+    echo "# ${#NO_POLICY[@]} finished run(s) without policy_best.pt (from before policy files), not re-evaluated:"
+    printf '#   %s\n' "${NO_POLICY[@]}"
+fi
 if [ "$DRY_RUN" = 1 ]; then
     for i in "${!RUN_CMDS[@]}"; do
-        [ -f "${RUN_DIRS[$i]}/checkpoint.pt" ] && echo "${RUN_CMDS[$i]} --resume" || echo "${RUN_CMDS[$i]}"
+        [ -f "${RUN_DIRS[$i]}/checkpoint.pt" ] && [ "$REEVALUATE_BEST" = 0 ] && echo "${RUN_CMDS[$i]} --resume" || echo "${RUN_CMDS[$i]}"
     done
-    echo "# $total to run, $skipped finished (profile $PROFILE, JOBS=$JOBS)"
+    echo "# $total to run, $skipped $what (profile $PROFILE, JOBS=$JOBS)"
     exit 0
 fi
 
@@ -443,7 +477,7 @@ run_one() {  # index slot: run RUN_CMDS[index] on the slot's cores and GPU; its 
 }
 
 sweep_start=$(date +%s)
-echo "$total runs to do, $skipped finished, $JOBS at once (profile $PROFILE)"
+echo "$total runs to do, $skipped $what, $JOBS at once (profile $PROFILE)"
 for i in "${!RUN_CMDS[@]}"; do
     while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done
     slot=0  # the first slot whose run has ended
@@ -468,7 +502,8 @@ for i in "${!RUN_CMDS[@]}"; do
     fi
 done
 rm -rf "$STATUS_DIR"
-echo "sweep: $((total - failed)) of $total runs finished in ${elapsed}s ($skipped skipped as finished)"
+[ "$REEVALUATE_BEST" = 1 ] && what="skipped" || what="skipped as finished"
+echo "sweep: $((total - failed)) of $total runs finished in ${elapsed}s ($skipped $what)"
 
 if [ "$REPORT" = 1 ]; then
     "$PYTHON" "$HERE/report.py" --runs "$RUNS" --out "$RESULTS" --expected-seeds "${#SEED_LIST[@]}" \

@@ -323,3 +323,50 @@ def test_evaluate_bad_input_is_one_line_and_writes_nothing(script, case, trained
     assert_one_error_line(result, expected)
     assert not marker.exists() and folder_state(folder) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+
+
+# ---------------------------------------------------------------------------------------------
+# benchmark.sh --reevaluate-best
+# ---------------------------------------------------------------------------------------------
+
+
+def reevaluate(runs, *args):
+    env = {k: v for k, v in os.environ.items() if k not in ("ALGOS", "DATASETS", "SEEDS", "JOBS", "RUNS", "PROFILE")}
+    env |= {"PYTHON": sys.executable, "ALGOS": "bc fbc", "SEEDS": "0 1"}
+    return subprocess.run(
+        ["bash", str(ROOT / "benchmark.sh"), "--quick", "--runs", str(runs), "--reevaluate-best", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_reevaluate_best_evaluates_each_finished_runs_best_policy_once(trained, tmp_path):
+    runs, source = tmp_path / "runs", trained("bc")
+    for name in ("bc__hopper-medium-replay__s0", "bc__hopper-medium-replay__s1", "fbc__hopper-medium-replay__s0"):
+        (runs / name).mkdir(parents=True)
+        for file in ("summary.json", "config.json", "evals.csv", "checkpoint.pt", "policy_best.pt", "policy_final.pt"):
+            (runs / name / file).write_bytes((source / file).read_bytes())
+    (runs / "bc__hopper-medium-replay__s1" / "policy_best.pt").unlink()  # a run of before policy files
+    (runs / "fbc__hopper-medium-replay__s0" / "summary.json").unlink()  # not finished
+    done = runs / "bc__hopper-medium-replay__s0"
+
+    dry = reevaluate(runs, "--datasets", "hopper-medium-replay", "--dry-run")
+    assert dry.returncode == 0, dry.stderr
+    lines = [line for line in dry.stdout.splitlines() if not line.startswith("#")]
+    assert lines == [f"{sys.executable} {ROOT}/algos/bc.py --evaluate {done}/policy_best.pt --eval-episodes 100"]
+    assert "no policy_best.pt" in dry.stdout and "bc__hopper-medium-replay__s1" in dry.stdout
+    assert not list(runs.rglob("evaluate_*"))
+
+    # the policy's own dataset (the fixture file here) gives the env; --device after -- reaches the script
+    ran = reevaluate(runs, "--datasets", "hopper-medium-replay", "--no-report", "--", "--device", "cpu")
+    assert ran.returncode == 0, ran.stdout + ran.stderr
+    (out,) = done.glob("evaluate_policy_best_*.json")
+    result = json.loads(out.read_text())
+    assert out.name == "evaluate_policy_best_5000.json" and result["episodes"] == 100 and len(result["scores"]) == 100
+    assert "--resume" not in (done / "log.txt").read_text()  # a finished run is evaluated, never continued
+
+    again = reevaluate(runs, "--datasets", "hopper-medium-replay", "--dry-run")
+    assert [line for line in again.stdout.splitlines() if not line.startswith("#")] == []
+    assert f"skip {done} (re-evaluated already" in again.stdout
