@@ -80,10 +80,11 @@ class Args:
     curves: bool = True
     """draw the learning-curve PNGs"""
     bootstrap_reps: int = 10_000
-    """stratified-bootstrap repetitions of the aggregate statistics (rliable); 10k: CI endpoints move by
-    at most 0.02 between bootstrap seeds on 275 runs, in under a minute on 2 cores (README)"""
+    """stratified-bootstrap repetitions of the aggregate statistics (rliable); docs/report.md on the count"""
     bootstrap_seed: int = 0
     """seed of the bootstrap: the same runs and seed give the same report"""
+    title: Optional[str] = None
+    """top heading of report.md (default: Results of `<runs>`); "" for none, under a page's own heading"""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -810,7 +811,19 @@ def save_plot(fig, ax, path: Path, legend_size: int = 8, **labels) -> Path:
             chars = int(max(map(len, lines)) * room / width)
             ax.title.set_text("\n".join(textwrap.fill(line, chars) for line in lines))
         fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    return write_png(fig, path, dpi=120)
+
+
+MAX_PNG_BYTES = 300_000  # a PNG of a docs page stays under this (tests/test_docs.py checks docs/)
+
+
+def write_png(fig, path: Path, dpi: int, **savefig_args) -> Path:
+    """`fig` saved to `path` at `dpi`, or, where that file is over MAX_PNG_BYTES, at the lower
+    resolution that brings it under (a PNG's size grows about with its pixels, dpi squared)."""
+    fig.savefig(path, dpi=dpi, **savefig_args)
+    while (size := path.stat().st_size) > MAX_PNG_BYTES and dpi > 10:
+        dpi = max(10, int(dpi * min(0.9, math.sqrt(MAX_PNG_BYTES / size))))
+        fig.savefig(path, dpi=dpi, **savefig_args)
     return path
 
 
@@ -862,8 +875,8 @@ def benchmark_scores(runs, algo, datasets, metric: str = "final") -> Optional[Sc
 def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
     """rliable's P(X > Y) (its `metrics.probability_of_improvement`): per dataset, the Mann-Whitney U
     of X over Y / (n_x n_y), i.e. the fraction of (x, y) run pairs with x > y, ties counting half;
-    averaged over datasets. Counted here in one array operation: rliable's per-dataset scipy calls
-    (with a p-value it discards) cost 2 ms each, over half of a report at 2000 bootstrap repetitions.
+    averaged over datasets. Counted here in one array operation for all datasets, where rliable calls
+    scipy once per dataset (for a p-value it discards), thousands of times per report (docs/speed.md).
     Equal to rliable's (tests/test_report_stats.py)."""
     x, y = scores_x[:, None, :], scores_y[None, :, :]
     return float(np.mean((x > y).mean((0, 1)) + 0.5 * (x == y).mean((0, 1))))
@@ -871,8 +884,8 @@ def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> fl
 
 def iqm_per_step(scores: np.ndarray) -> np.ndarray:
     """rliable's `aggregate_iqm` (scipy's 25% trimmed mean of all runs and datasets) at each step of
-    (seeds, datasets, steps) scores: the mean of the sorted middle, all steps in one sort (scipy's
-    call costs 1 ms of argument checks, thousands of times per report)."""
+    (seeds, datasets, steps) scores: the mean of the sorted middle, all steps in one sort, where rliable
+    calls scipy once per step, thousands of times per report (docs/speed.md)."""
     runs = np.sort(scores.reshape(-1, scores.shape[-1]), axis=0)
     cut = int(0.25 * len(runs))  # scipy's trim_mean cuts int(proportion * n) from each end
     return runs[cut : len(runs) - cut].mean(0)
@@ -979,12 +992,13 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
 
     intervals = lambda score_dict, func: interval_estimates(score_dict, func, reps, seed)  # noqa: E731
 
-    def save(fig, name):
+    def save(fig, name, caption):
+        """The figure to aggregates/<name>, shown in the markdown under its caption."""
         path = out / "aggregates" / name
         path.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, dpi=110, bbox_inches="tight")
+        pngs.append(write_png(fig, path, dpi=110, bbox_inches="tight"))
         plt.close(fig)
-        pngs.append(path)
+        md.extend([f"*Figure: {caption}.*", "", f"![{caption}](aggregates/{name})", ""])
 
     def aggregate(x):
         return np.array(
@@ -1101,7 +1115,9 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             if metric == "reevaluated":
                 md += [selection_bias(reevaluated, algos, title, unit, scale), ""]
 
-            # plots: interval estimates, probability of improvement, performance profiles
+            # plots: interval estimates, probability of improvement, performance profiles, each named by
+            # its benchmark and metric in its title and caption (final and best look alike otherwise)
+            figure_title = f"{title}, {heading}"
             if points:
                 fig, _ = plot_utils.plot_interval_estimates(
                     {a.upper(): v for a, v in points.items()},
@@ -1112,10 +1128,16 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                     xlabel_y_coordinate=-0.3,
                     colors={a.upper(): COLORS.get(a, f"C{i}") for i, a in enumerate(points)},
                 )
-                save(fig, f"{bench}_{metric}_intervals.png")
+                fig.suptitle(figure_title, y=1.02)
+                save(
+                    fig,
+                    f"{bench}_{metric}_intervals.png",
+                    f"{figure_title}: IQM, mean, median and optimality gap ({unit}), 95% CIs",
+                )
             if poi:
                 ax = plot_utils.plot_probability_of_improvement(poi, poi_cis)
-                save(ax.figure, f"{bench}_{metric}_improvement.png")
+                ax.set_title(figure_title, fontsize=10)
+                save(ax.figure, f"{bench}_{metric}_improvement.png", f"{figure_title}: P(X > Y), 95% CIs")
             if points:
                 taus = np.linspace(0.0, max(1.0, max(float(matrices[a].max()) for a in points)), 81)
                 profiles, profile_cis = intervals(
@@ -1134,7 +1156,8 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                     ticklabelsize=9,
                 )
                 ax.legend(ax.get_lines(), [a.upper() for a in profiles], fontsize=8)
-                save(fig, f"{bench}_{metric}_profiles.png")
+                ax.set_title(figure_title, fontsize=10)
+                save(fig, f"{bench}_{metric}_profiles.png", f"{figure_title}: performance profiles, 95% CIs")
 
         # IQM learning curves over gradient steps and wall-clock, with bootstrap bands
         curves = {a: iqm_curves(per_algo[a]) for a in bootstrapped}
@@ -1150,11 +1173,15 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                     color = COLORS.get(a, f"C{i}")
                     ax.plot(c[x_index], iqms[a], color=color, label=a.upper(), marker="o", ms=3)
                     ax.fill_between(c[x_index], iqm_cis[a][0], iqm_cis[a][1], color=color, alpha=0.2, lw=0)
-                ax.set(title=f"{title}: IQM", xlabel=xlabel, ylabel=f"IQM {unit}")
+                ax.set(title=f"{title}: IQM of each evaluation", xlabel=xlabel, ylabel=f"IQM {unit}")
                 ax.grid(alpha=0.3)
                 ax.legend(fontsize=8)
                 fig.tight_layout()
-                save(fig, f"{bench}_iqm_{suffix}.png")
+                save(
+                    fig,
+                    f"{bench}_iqm_{suffix}.png",
+                    f"{title}: IQM learning curves against {xlabel}, every evaluation during training, 95% CIs",
+                )
     return md, pngs
 
 
@@ -1646,6 +1673,76 @@ def ablation_sentence(options, rows, columns, cells, bench_of) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
+BENCHMARK_NAMES = {"d4rl": "D4RL", "robomimic": "robomimic", "minari": "Minari", None: "other"}
+
+
+def seeds_text(runs: list[Run]) -> str:
+    """ "0, 1, 2", or, where the methods ran different seeds, "BC 0, 1, 2; DT 0, 1"."""
+    seeds = {a: sorted({r.seed for r in runs if r.algo == a}) for a in dict.fromkeys(r.algo for r in runs)}
+    if len({tuple(s) for s in seeds.values()}) == 1:
+        return ", ".join(map(str, next(iter(seeds.values()))))
+    return "; ".join(f"{a.upper()} {', '.join(map(str, s))}" for a, s in seeds.items())
+
+
+def evaluation_text(config: dict) -> Optional[str]:
+    """How a run was evaluated, from its config: "10 episodes an evaluation, 20 at the end"."""
+    if "eval_episodes" not in config:
+        return None
+    final = config.get("final_eval_episodes", config["eval_episodes"])
+    return f"{config['eval_episodes']} episodes an evaluation, {final} at the end"
+
+
+def provenance_markdown(root: Path, runs: list[Run], ablation_runs: list[Run], algos) -> str:
+    """The table at the top of the report: which runs it is made of, their seeds, data files, budgets
+    and hardware, all read from the runs' config.json, so a page of results needs no hand-written label.
+    A budget is as the runs ran it, gradient steps × batch (× K), with their evaluation episodes."""
+    every = runs + ablation_runs
+    finished = sum(r.finished for r in runs)
+    rows = [("runs folder", f"`{root}`")]
+    count_text = f"{len(runs)} in the paper's setting ({finished} finished, {len(runs) - finished} unfinished)"
+    if ablation_runs:
+        count_text += f"; {len(ablation_runs)} of ablation settings"
+    rows.append(("runs", count_text))
+    rows.append(("seeds", seeds_text(every) if every else "—"))
+    by_benchmark = {}  # "d4rl", ..., None for a dataset of no benchmark -> the --dataset arguments
+    for r in every:
+        by_benchmark.setdefault(run_benchmark(r.config, r.dataset), set()).add(str(r.config.get("dataset", r.dataset)))
+    for bench in sorted(by_benchmark, key=lambda b: (b not in BENCHMARK_NAMES, str(b))):
+        files = ", ".join(f"`{d}`" for d in sorted(by_benchmark[bench]))
+        rows.append((f"data, {BENCHMARK_NAMES.get(bench, bench)}", files))
+    for a in [a for a in dict.fromkeys([*algos, *sorted({r.algo for r in every})]) if any(r.algo == a for r in every)]:
+        mine = [r for r in every if r.algo == a]
+        budgets = {  # (steps, batch, K) -> as written; K for the methods that have one (DT, FDT), even K = 1
+            b[:3]: f"{b[0]:,} steps × {b[1]:,}" + (f" × K {b[2]}" if r.config.get("context_len") is not None else "")
+            for r in mine
+            if (b := run_budget(r))
+        }
+        evaluations = sorted({e for r in mine if (e := evaluation_text(r.config))})
+        parts = [
+            " or ".join(text for _, text in sorted(budgets.items())) or "steps and batch not recorded",
+            " or ".join(evaluations) or "evaluation episodes not recorded",
+        ]
+        rows.append((f"budget, {a.upper()}", "; ".join(parts)))
+    hardware = {}
+    for r in every:
+        hardware.setdefault(r.config.get("hardware"), []).append(r)
+    if set(hardware) <= {None}:
+        hardware_text = "not recorded"
+    elif len(hardware) == 1:
+        hardware_text = str(next(iter(hardware)))
+    else:
+        hardware_text = "; ".join(
+            f"{'not recorded' if h is None else h} ({count(len(rs), 'run')})"
+            for h, rs in sorted(hardware.items(), key=lambda kv: (kv[0] is None, str(kv[0])))
+        )
+    rows.append(("hardware", hardware_text))
+    lines = ["| Provenance | |", "|---|---|"]
+    for key, value in rows:
+        cell = str(value).replace("|", "\\|")  # a | inside a cell would end it
+        lines.append(f"| {key} | {cell} |")
+    return "\n".join(lines)
+
+
 def status_markdown(runs, warnings, notes) -> str:
     lines = []
     for a, d in sorted({(r.algo, r.dataset) for r in runs}):
@@ -1677,8 +1774,9 @@ def main(args: Args) -> str:
     out.mkdir(parents=True, exist_ok=True)
     finished = sum(r.finished for r in runs)
     reevaluated = any(score_of(r, "reevaluated") is not None for r in runs)
-    md = [
-        f"# Results of `{root}`",
+    title = f"Results of `{root}`" if args.title is None else args.title
+    md = ([f"# {title}", ""] if title else []) + [
+        provenance_markdown(root, runs, ablation_runs, algos),
         "",
         f"{finished} finished and {len(runs) - finished} unfinished runs. Each cell: mean ± std over seeds "
         f"(population std) of the finished runs; `(n=k)` when a cell has k ≠ {args.expected_seeds} seeds, "
@@ -1748,10 +1846,9 @@ def main(args: Args) -> str:
                 f"{args.bootstrap_reps} repetitions, seed {args.bootstrap_seed}). IQM: mean of the middle 50% of runs; "
                 "optimality gap: mean shortfall below 1 (lower is better); P(X > Y): the probability that a run of X "
                 "scores above a run of Y on the same dataset, averaged over the datasets both ran. "
-                "Plots in `aggregates/`.",
+                "Each plot follows the numbers it shows; the files are in `aggregates/`.",
                 "",
             ] + aggregate_md
-            md += [f"![{p.stem}](aggregates/{p.name})" for p in sorted((out / "aggregates").glob("*.png"))] + [""]
 
     if ablation_runs:
         md += [
