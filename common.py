@@ -641,7 +641,7 @@ def _make_batch_env(
     return EpisodeRecorder(env)
 
 
-VIDEO_SIZE = 256  # pixels a side: software EGL takes ~0.1 s for a 480-pixel MuJoCo frame here
+VIDEO_SIZE = 256  # pixels a side: small frames keep software rendering cheap (docs/speed.md#videos)
 
 
 class EpisodeRecorder(gym.Wrapper):
@@ -828,8 +828,8 @@ def make_robomimic_env(env_args: dict, observations: np.ndarray | None = None, r
 def default_eval_workers(benchmark: str) -> int:
     """Evaluation worker processes by default: on robomimic one per CPU this process may use
     (`os.sched_getaffinity`, so a SLURM task's --cpus-per-task is respected), since a robosuite step
-    costs milliseconds; on D4RL none, since a gymnasium MuJoCo step costs less than sending it to a
-    process and back (README, Speed)."""
+    costs far more than sending it to a process and back; on D4RL none, since a gymnasium MuJoCo step
+    costs less (docs/speed.md#evaluation-in-worker-processes)."""
     return len(os.sched_getaffinity(0)) if benchmark == "robomimic" else 0
 
 
@@ -897,7 +897,7 @@ class BatchedEnvs:
         import multiprocessing
 
         # forkserver: workers fork from a small server process that imported the calling script once;
-        # fork of this process would copy its address space (a robosuite env reserves ~1.6 GB of it),
+        # fork of this process would copy its address space (a robosuite env reserves gigabytes of it),
         # threads and GPU context, and spawn would import the script, torch and all, into each worker
         context = multiprocessing.get_context("forkserver")
         self = cls.__new__(cls)

@@ -1119,7 +1119,7 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             # its benchmark and metric in its title and caption (final and best look alike otherwise)
             figure_title = f"{title}, {heading}"
             if points:
-                fig, _ = plot_utils.plot_interval_estimates(
+                fig, axes = plot_utils.plot_interval_estimates(
                     {a.upper(): v for a, v in points.items()},
                     {a.upper(): v for a, v in cis.items()},
                     metric_names=AGGREGATES,
@@ -1128,7 +1128,9 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
                     xlabel_y_coordinate=-0.3,
                     colors={a.upper(): COLORS.get(a, f"C{i}") for i, a in enumerate(points)},
                 )
-                fig.suptitle(figure_title, y=1.02)
+                # above rliable's metric titles (xx-large, over axes only 0.37 inches a method high)
+                top = axes[0].get_position().y1 + 0.45 / fig.get_figheight()
+                fig.suptitle(figure_title, y=top, va="bottom", fontsize="xx-large")
                 save(
                     fig,
                     f"{bench}_{metric}_intervals.png",
