@@ -6,6 +6,11 @@ Writes to --out: `report.md` (every table, for "best during training" and "final
 (the same cells, one row per table x metric x row x algo), `cost.csv`, and `curves/<dataset>.png`
 (score against gradient steps) plus `curves/<dataset>_wallclock.png` (against wall-clock seconds).
 
+report.md opens with a provenance table read from the runs' config.json: the runs folder, the
+number of runs, seeds, data files per benchmark, each method's budget as it ran (steps x batch, x K
+for DT and FDT) with its evaluation episodes, and the hardware (the runs' "hardware" key, else "not
+recorded"). Each PNG is written under MAX_PNG_BYTES, so `--out docs/results` suits the docs site.
+
 How the numbers are made:
 - A run is a folder under --runs holding config.json or summary.json; its (algo, dataset, seed)
   are read from summary.json (config.json for an unfinished run), never from the folder name.
