@@ -2,7 +2,7 @@
 # Run algorithms x datasets x seeds, then write the paper's tables and learning curves (report.py).
 #
 #   bash benchmark.sh                                  # the paper sweep: 5 algos x 11 datasets x 5 seeds
-#   bash benchmark.sh --quick                          # CPU profile, about 4 min on 2 cores (see below)
+#   bash benchmark.sh --quick                          # CPU profile: BC vs FBC, small budgets (docs/sweeps.md)
 #   ALGOS="bc fbc" SEEDS="0 1" bash benchmark.sh -- --device cuda --track
 #   DATASETS="/data/hopper_medium_replay.hdf5 lift-mg" bash benchmark.sh --dry-run
 #   bash benchmark.sh --launcher slurm --dry-run       # print the SLURM batch script, submit nothing
@@ -84,13 +84,11 @@ REGISTERED=" $(echo $PAPER_DATASETS) lift-mg-dense can-mg-dense "
 
 # Quick profile (CPU): BC vs FBC on two sparsified Hopper sets, 3 seeds, 10k gradient steps each
 # (1/10 of the paper's), evaluated every 2k steps on 10 episodes (20 at the end): 12 runs, 2 at once.
-# Measured on 2 shared cores: 4 min; final score medium-replay BC 18.0 ± 3.6 vs FBC 32.2 ± 3.0,
-# medium-expert BC 81.2 ± 6.2 vs FBC 92.0 ± 0.2 (on Hopper data in the D4RL layout, not D4RL's own files).
-# Left out by default: robomimic (each of its 400-step episodes costs ~3 s of robosuite) and DT/FDT/CQL
-# (a DT step, batch 512 x 60 tokens, takes seconds on a CPU). Name them in ALGOS/DATASETS to add them;
-# they get the flags below: DT/FDT 3000 steps at batch 64, which learn (README; 47 min on 2 cores
-# with BC and FBC), CQL 50 steps at its batch of 2048 (0.4 steps/s on one core), which measure its cost
-# only. The -quick ablations leave CQL out too (dense-quick: BC, FBC, DT, FDT) unless ALGOS names it.
+# Left out by default: robomimic (robosuite episodes are slow to simulate) and DT/FDT/CQL (their steps
+# at the paper's batch sizes are GPU work). Name them in ALGOS/DATASETS to add them; they get the flags
+# below: DT/FDT 3000 steps at batch 64, which learn (docs/algorithms/dt.md#results), CQL 50 steps at
+# its batch of 2048, which measure its cost only. The -quick ablations leave CQL out too (dense-quick:
+# BC, FBC, DT, FDT) unless ALGOS names it. What each profile costs: docs/speed.md#sweeps.
 QUICK_ALGOS="bc fbc"
 QUICK_DATASETS="hopper-medium-replay hopper-medium-expert"
 QUICK_SEEDS="0 1 2"

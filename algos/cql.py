@@ -12,6 +12,7 @@ import json
 import math
 import os
 import pickle
+import platform
 import re
 import signal
 import sys
@@ -33,13 +34,13 @@ import common
 @dataclass
 class Args:
     dataset: str = "hopper-medium-replay"
-    """registered dataset name (see README) or a path to a local .hdf5 file"""
+    """registered dataset name (docs/datasets.md) or a path to a local .hdf5 file"""
     env: Optional[str] = None
     """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
     reward: Literal["sparse", "dense"] = "sparse"
-    """sparse: the paper's rewards (sparsified D4RL, robomimic success); dense: the file's own per-step rewards"""
+    """sparse: the paper's rewards (sparsified D4RL, robomimic success); dense: the file's per-step rewards"""
     data_fraction: float = 1.0
-    """train on this fraction of the trajectories, whole ones drawn by --seed (the same for every algorithm)"""
+    """fraction of the trajectories to train on, whole ones drawn by --seed (the same in every algorithm)"""
     seed: int = 0
     """seed of the network init, the batches, the sampled actions and the evaluation episodes"""
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
@@ -55,7 +56,7 @@ class Args:
     policy_lr: float = 3e-4
     """Adam learning rate of the actor and of the entropy temperature"""
     qf_lr: Optional[float] = None
-    """Adam learning rate of the Q networks and of the Lagrange multiplier (default: 3e-4 D4RL, 1e-3 robomimic)"""
+    """Adam lr of the Q networks and of the Lagrange multiplier (default: 3e-4 D4RL, 1e-3 robomimic)"""
     actor_hidden_dims: Optional[tuple[int, ...]] = None
     """actor hidden layer sizes (default: 256 256 256 on D4RL as CORL, 300 400 on robomimic)"""
     critic_hidden_dims: Optional[tuple[int, ...]] = None
@@ -77,9 +78,9 @@ class Args:
     cql_importance_sample: bool = True
     """weight the sampled actions' Q by 1 / their sampling density inside the log-sum-exp"""
     cql_lagrange: Optional[bool] = None
-    """tune the penalty weight by dual gradient descent (default: off on D4RL, on for robomimic; see README)"""
+    """tune the penalty weight by dual gradient descent (default: off on D4RL, on for robomimic)"""
     cql_target_action_gap: Optional[float] = None
-    """Lagrange threshold tau the penalty is driven to (default: -1 D4RL, 5 robomimic; unused without --cql-lagrange)"""
+    """Lagrange threshold tau of the penalty (default: -1 D4RL, 5 robomimic; needs --cql-lagrange)"""
     reward_scale: float = 1.0
     """training reward = reward_scale * sparse reward + reward_bias"""
     reward_bias: float = 0.0
@@ -95,19 +96,17 @@ class Args:
     eval_envs: int = 50
     """envs stepping together during evaluation; more episodes run in further rounds"""
     eval_workers: Optional[int] = None
-    """processes stepping the evaluation envs, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
+    """evaluation env processes, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
     capture_video: bool = False
     """record each evaluation's first episode to run_dir/videos/<step>.mp4 (and to wandb with --track)"""
     run_dir: Optional[str] = None
-    """output folder (default: runs/<algo>__<dataset>__s<seed>, with each setting that is not the paper's
-    named before the seed as benchmark.sh names it: __dense, __top5, __k5, __k20-noreturn, __frac10, ...)"""
+    """output folder (default: runs/<algo>__<dataset>[__<setting>]__s<seed>, named as benchmark.sh does)"""
     resume: bool = False
     """continue the run in `run_dir` from its last checkpoint"""
     evaluate: Optional[str] = None
-    """train nothing: play this policy file (a run folder: its policy_final.pt) for --eval-episodes episodes
-    in the env of its run's dataset (or of --dataset), and write evaluate_<policy>_<seed>.json beside it"""
+    """train nothing: evaluate this policy file (a run folder: its policy_final.pt); see docs/outputs.md"""
     eval_seed: Optional[int] = None
-    """first episode seed of --evaluate (default: 10_000 x the run's seed + 5_000, never played in training)"""
+    """first episode seed of --evaluate (default: 10_000 x the run's seed + 5_000, not played in training)"""
     track: bool = False
     """log to Weights & Biases (WANDB_MODE is respected)"""
     wandb_project: str = "sparse-dt-vs-fbc"
@@ -345,7 +344,7 @@ def evaluate(actor, envs, data, num_episodes, seed, device):
     envs.num_envs) with the deterministic policy; returns each episode's env return and score."""
     actor.eval()
     threads = torch.get_num_threads()
-    if envs.workers:  # the cores step the envs; more torch threads here only compete with them (measured)
+    if envs.workers:  # the cores step the envs; more torch threads here only compete with them (docs/speed.md)
         torch.set_num_threads(1)
     returns, scores = [], []
     for first in range(0, num_episodes, envs.num_envs):
@@ -474,6 +473,19 @@ def evaluate_saved_policy(args: Args) -> dict:
     return result
 
 
+def hardware_name(device) -> str:
+    """What the run computes on, for report.py's provenance table: the GPU's name on cuda, else the CPU's model."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:  # not Linux
+        pass
+    return platform.processor() or "unknown CPU"
+
+
 class Stopped(Exception):
     """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
@@ -496,8 +508,8 @@ def bootstrap_stops(data):
 
 
 def main(args: Args):
-    # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 CPUs compute
-    # on them many times slower, and robomimic states near 0 (1e-33) drive weights and Adam's state there
+    # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 arithmetic on them
+    # is slow, and robomimic states near 0 (1e-33) drive weights and Adam's state there (docs/speed.md)
     torch.set_flush_denormal(True)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
@@ -562,6 +574,7 @@ def main(args: Args):
         "num_trajectories": data.num_trajectories,
         "num_transitions": len(data.observations),
         "eval_workers": len(envs.workers),
+        "hardware": hardware_name(device),
     }
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:

@@ -9,6 +9,7 @@ import csv
 import json
 import os
 import pickle
+import platform
 import re
 import signal
 import sys
@@ -30,15 +31,15 @@ import common
 @dataclass
 class Args:
     dataset: str = "hopper-medium-replay"
-    """registered dataset name (see README) or a path to a local .hdf5 file"""
+    """registered dataset name (docs/datasets.md) or a path to a local .hdf5 file"""
     top_percent: float = 10.0
     """D4RL: keep the trajectories whose return is in this top percent (robomimic: successful ones)"""
     env: Optional[str] = None
     """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
     reward: Literal["sparse", "dense"] = "sparse"
-    """sparse: the paper's rewards (sparsified D4RL, robomimic success); dense: the file's own per-step rewards"""
+    """sparse: the paper's rewards (sparsified D4RL, robomimic success); dense: the file's per-step rewards"""
     data_fraction: float = 1.0
-    """train on this fraction of the trajectories, whole ones drawn by --seed (the same for every algorithm)"""
+    """fraction of the trajectories to train on, whole ones drawn by --seed (the same in every algorithm)"""
     seed: int = 0
     """seed of the network init, the batches and the evaluation episodes"""
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
@@ -64,7 +65,7 @@ class Args:
     num_layers: int = 2
     """hidden layers"""
     normalize_states: bool = True
-    """standardize states with the dataset mean/std (robomimic too: closer to the paper than raw states, README)"""
+    """standardize states with the dataset mean/std (robomimic too: docs/algorithms/bc.md)"""
     eval_every: int = 10
     """evaluate every this many epochs (and always after the last)"""
     eval_episodes: int = 50
@@ -74,19 +75,17 @@ class Args:
     eval_envs: int = 50
     """envs stepping together during evaluation; more episodes run in further rounds"""
     eval_workers: Optional[int] = None
-    """processes stepping the evaluation envs, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
+    """evaluation env processes, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
     capture_video: bool = False
     """record each evaluation's first episode to run_dir/videos/<step>.mp4 (and to wandb with --track)"""
     run_dir: Optional[str] = None
-    """output folder (default: runs/<algo>__<dataset>__s<seed>, with each setting that is not the paper's
-    named before the seed as benchmark.sh names it: __dense, __top5, __k5, __k20-noreturn, __frac10, ...)"""
+    """output folder (default: runs/<algo>__<dataset>[__<setting>]__s<seed>, named as benchmark.sh does)"""
     resume: bool = False
     """continue the run in `run_dir` from its last checkpoint"""
     evaluate: Optional[str] = None
-    """train nothing: play this policy file (a run folder: its policy_final.pt) for --eval-episodes episodes
-    in the env of its run's dataset (or of --dataset), and write evaluate_<policy>_<seed>.json beside it"""
+    """train nothing: evaluate this policy file (a run folder: its policy_final.pt); see docs/outputs.md"""
     eval_seed: Optional[int] = None
-    """first episode seed of --evaluate (default: 10_000 x the run's seed + 5_000, never played in training)"""
+    """first episode seed of --evaluate (default: 10_000 x the run's seed + 5_000, not played in training)"""
     track: bool = False
     """log to Weights & Biases (WANDB_MODE is respected)"""
     wandb_project: str = "sparse-dt-vs-fbc"
@@ -133,8 +132,8 @@ class Actor(nn.Module):
 
 def clip_grad_norm_(module, max_norm):
     """nn.utils.clip_grad_norm_ written out: scale all gradients together so their L2 norm is at
-    most max_norm. The norm comes from dot products; on a CPU, torch's version (norm kernel and
-    bookkeeping) costs about 3x as much, a tenth of this small MLP's whole step."""
+    most max_norm. The norm comes from dot products, which for this small MLP cost less than torch's
+    norm kernel and bookkeeping (docs/speed.md#where-the-time-goes)."""
     norm = torch.stack([p.grad.flatten().dot(p.grad.flatten()) for p in module.parameters()]).sum().sqrt()
     scale = (max_norm / (norm + 1e-6)).clamp(max=1.0)  # kept a tensor: no GPU synchronization
     for p in module.parameters():
@@ -147,7 +146,7 @@ def evaluate(actor, envs, data, num_episodes, seed, device):
     envs.num_envs); returns each episode's env return and score."""
     actor.eval()
     threads = torch.get_num_threads()
-    if envs.workers:  # the cores step the envs; more torch threads here only compete with them (measured)
+    if envs.workers:  # the cores step the envs; more torch threads here only compete with them (docs/speed.md)
         torch.set_num_threads(1)
     returns, scores = [], []
     for first in range(0, num_episodes, envs.num_envs):
@@ -276,6 +275,19 @@ def evaluate_saved_policy(args: Args) -> dict:
     return result
 
 
+def hardware_name(device) -> str:
+    """What the run computes on, for report.py's provenance table: the GPU's name on cuda, else the CPU's model."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:  # not Linux
+        pass
+    return platform.processor() or "unknown CPU"
+
+
 class Stopped(Exception):
     """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
@@ -288,8 +300,8 @@ def raise_stopped(signum, frame):
 
 
 def main(args: Args):
-    # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 CPUs compute
-    # on them many times slower, and robomimic states near 0 (1e-33) drive weights and Adam's state there
+    # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 arithmetic on them
+    # is slow, and robomimic states near 0 (1e-33) drive weights and Adam's state there (docs/speed.md)
     torch.set_flush_denormal(True)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
@@ -329,7 +341,7 @@ def main(args: Args):
     actor = Actor(
         data.obs_dim, data.act_dim, args.hidden_dim, args.num_layers, obs_mean, obs_std, act_space.low, act_space.high
     ).to(device)
-    # fused: the whole update in one kernel; the whole step is 1.6-1.7x faster than with the default on a CPU
+    # fused: the whole update in one kernel (the default runs several per parameter tensor)
     optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay, fused=True)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, list(args.lr_decay_epochs), args.lr_decay_factor)
     generator = torch.Generator(device=device).manual_seed(args.seed)
@@ -354,6 +366,7 @@ def main(args: Args):
         "num_trajectories": data.num_trajectories,
         "num_transitions": len(data.observations),
         "eval_workers": len(envs.workers),
+        "hardware": hardware_name(device),
     }
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:

@@ -9,6 +9,7 @@ import csv
 import json
 import os
 import pickle
+import platform
 import re
 import signal
 import sys
@@ -35,21 +36,21 @@ ROBOMIMIC_TARGET_RETURN = 1.0
 @dataclass
 class Args:
     dataset: str = "hopper-medium-replay"
-    """registered dataset name (see README) or a path to a local .hdf5 file"""
+    """registered dataset name (docs/datasets.md) or a path to a local .hdf5 file"""
     top_percent: float = 10.0
     """D4RL: keep the trajectories whose return is in this top percent (robomimic: successful ones)"""
     env: Optional[str] = None
     """env of a local D4RL-layout file whose name does not start with it (hopper, Hopper-v5, ...)"""
     reward: Literal["sparse", "dense"] = "sparse"
-    """sparse: the paper's rewards (sparsified D4RL, robomimic success); dense: the file's own per-step rewards"""
+    """sparse: the paper's rewards (sparsified D4RL, robomimic success); dense: the file's per-step rewards"""
     data_fraction: float = 1.0
-    """train on this fraction of the trajectories, whole ones drawn by --seed (the same for every algorithm)"""
+    """fraction of the trajectories to train on, whole ones drawn by --seed (the same in every algorithm)"""
     seed: int = 0
     """seed of the network init, the batches, dropout and the evaluation episodes"""
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
     """torch device"""
     precision: Literal["fp32", "bf16"] = "fp32"
-    """bf16: autocast matmuls to bfloat16 in training and evaluation; loss, weights, optimizer state stay fp32"""
+    """bf16: autocast matmuls to bfloat16 (training and evaluation); loss, weights, optimizer stay fp32"""
     epochs: int = 100
     """training epochs"""
     steps_per_epoch: int = 1000
@@ -77,16 +78,11 @@ class Args:
     condition_on_return: Annotated[bool, tyro.conf.FlagConversionOff] = True
     """feed the returns-to-go (a DT); False: (s, a) tokens only, BC over the last K steps"""
     max_ep_len: int = 1000
-    """rows of the learned timestep embedding; a timestep past the training data's longest trajectory
-    (or past this) reads the row of that trajectory's last timestep"""
+    """rows of the learned timestep embedding (timesteps past the training data's longest are clamped)"""
     rtg_scale: Optional[float] = None
-    """returns-to-go are divided by this (default: 1000 on D4RL, 1 on robomimic; robomimic
-    --reward dense: the default target, so returns-to-go lie in [0, 1] there too)"""
+    """returns-to-go are divided by this (default: 1000 on D4RL; robomimic: the default target, at least 1)"""
     target_return: Optional[tuple[float, ...]] = None
-    """evaluation target return(s), unscaled (default: HalfCheetah 6000, Hopper 3600, Walker2d 5000,
-    robomimic 1; robomimic --reward dense: the best trajectory return in the data). With several,
-    each is evaluated on the same episodes and logged as score@<target>; the `score` column (and
-    best/final score) is the first target's. With --evaluate: the targets to play (default: the run's)"""
+    """target return(s), unscaled (default: HalfCheetah 6000, Hopper 3600, Walker2d 5000, robomimic 1)"""
     normalize_states: bool = True
     """standardize states with the dataset mean/std (robomimic too)"""
     eval_every: int = 10
@@ -98,19 +94,17 @@ class Args:
     eval_envs: int = 50
     """envs stepping together during evaluation; more episodes run in further rounds"""
     eval_workers: Optional[int] = None
-    """processes stepping the evaluation envs, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
+    """evaluation env processes, 0 = this one (default: one per usable CPU on robomimic, 0 on D4RL)"""
     capture_video: bool = False
     """record each evaluation's first episode to run_dir/videos/<step>.mp4 (and to wandb with --track)"""
     run_dir: Optional[str] = None
-    """output folder (default: runs/<algo>__<dataset>__s<seed>, with each setting that is not the paper's
-    named before the seed as benchmark.sh names it: __dense, __top5, __k5, __k20-noreturn, __frac10, ...)"""
+    """output folder (default: runs/<algo>__<dataset>[__<setting>]__s<seed>, named as benchmark.sh does)"""
     resume: bool = False
     """continue the run in `run_dir` from its last checkpoint"""
     evaluate: Optional[str] = None
-    """train nothing: play this policy file (a run folder: its policy_final.pt) for --eval-episodes episodes
-    in the env of its run's dataset (or of --dataset), and write evaluate_<policy>_<seed>.json beside it"""
+    """train nothing: evaluate this policy file (a run folder: its policy_final.pt); see docs/outputs.md"""
     eval_seed: Optional[int] = None
-    """first episode seed of --evaluate (default: 10_000 x the run's seed + 5_000, never played in training)"""
+    """first episode seed of --evaluate (default: 10_000 x the run's seed + 5_000, not played in training)"""
     track: bool = False
     """log to Weights & Biases (WANDB_MODE is respected)"""
     wandb_project: str = "sparse-dt-vs-fbc"
@@ -280,9 +274,9 @@ class DecisionTransformer(nn.Module):
         return self.action_head(x.reshape(B, T, x.shape[1] // T, -1)[:, :, -2])  # the state tokens
 
     def act(self, returns_to_go, states, actions, timesteps):  # -> (B, act_dim)
-        """forward(...)[:, -1], the action of the last timestep, with a quarter less compute, for
-        evaluation: that action is not known yet, so its token is left out, and the last block
-        computes only the one output that is read, the last state token's."""
+        """forward(...)[:, -1], the action of the last timestep, with less compute, for evaluation:
+        that action is not known yet, so its token is left out, and the last block computes only the
+        one output that is read, the last state token's."""
         x = self.embed(returns_to_go, states, actions, timesteps)[:, :-1]  # ends with the last state token
         for block in self.blocks[:-1]:
             x = block(x)
@@ -310,7 +304,7 @@ def evaluate(model, envs, data, num_episodes, seed, target_return, rtg_scale, co
     """
     model.eval()
     threads = torch.get_num_threads()
-    if envs.workers:  # the cores step the envs; more torch threads here only compete with them (measured)
+    if envs.workers:  # the cores step the envs; more torch threads here only compete with them (docs/speed.md)
         torch.set_num_threads(1)
     subtract_rewards = data.benchmark == "robomimic" or data.reward == "dense"
     K = context_len
@@ -500,6 +494,19 @@ def evaluate_saved_policy(args: Args) -> dict:
     return result
 
 
+def hardware_name(device) -> str:
+    """What the run computes on, for report.py's provenance table: the GPU's name on cuda, else the CPU's model."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:  # not Linux
+        pass
+    return platform.processor() or "unknown CPU"
+
+
 class Stopped(Exception):
     """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
@@ -512,8 +519,8 @@ def raise_stopped(signum, frame):
 
 
 def main(args: Args):
-    # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 CPUs compute
-    # on them many times slower, and robomimic states near 0 (1e-33) drive weights and Adam's state there
+    # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 arithmetic on them
+    # is slow, and robomimic states near 0 (1e-33) drive weights and Adam's state there (docs/speed.md)
     torch.set_flush_denormal(True)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
@@ -618,6 +625,7 @@ def main(args: Args):
         "target_return": targets,
         "last_timestep": int(model.last_timestep),
         "eval_workers": len(envs.workers),
+        "hardware": hardware_name(device),
     }
     save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
     if args.track:
