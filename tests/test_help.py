@@ -79,13 +79,7 @@ def test_the_parser_reads_one_line_two_lines_and_long_help():
     assert [p.split(":")[0] for p in problems(text)] == ["--curves, --no-curves", "--algos {None}|{[STR [STR ...]]}"]
 
 
-ALGOS_PENDING = pytest.mark.xfail(reason="issue 26 phase 2: algos help pending", strict=True)
-
-
-@pytest.mark.parametrize(
-    "script",
-    [pytest.param(f"algos/{a}.py", marks=ALGOS_PENDING) for a in ("bc", "fbc", "cql", "dt", "fdt")] + ["report.py"],
-)
+@pytest.mark.parametrize("script", [f"algos/{a}.py" for a in ("bc", "fbc", "cql", "dt", "fdt")] + ["report.py"])
 def test_each_option_has_one_line_of_help(script):
     env = {**os.environ, "COLUMNS": str(COLUMNS), "PYTHONPATH": str(ROOT)}
     shown = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, env=env, capture_output=True, text=True)
