@@ -6,6 +6,8 @@
   (6 demos x 15 steps; demos 1, 3, 4, 5 successful, some with reward back to 0). Session-scoped.
 - `robomimic_dense_file`: the same layout and successes, with shaped rewards in [0, 0.5) on the
   other steps (a low_dim_dense file). Session-scoped.
+- `isolated_cache`: D4RL_DATASET_DIR in the test's tmp_path and no environment proxy for 127.0.0.1,
+  so that no test touches the user's real cache (the test_common_*.py files use it on every test).
 - `http_server`: a real HTTP server on 127.0.0.1 serving `http_server.root` (a fresh folder
   per test), honouring `Range: bytes=N-`; `http_server.mode` switches it to "normal",
   "drop" (announce the full Content-Length, send `drop_after` bytes, close), "stall" (the same,
@@ -44,6 +46,14 @@ def robomimic_file(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def robomimic_dense_file(tmp_path_factory) -> Path:
     return make_lift_file(tmp_path_factory.mktemp("robomimic_dense") / "lift_dense_tiny.hdf5", shaped=True)
+
+
+@pytest.fixture
+def isolated_cache(tmp_path, monkeypatch):
+    """No test may touch the user's real D4RL cache or go through an environment proxy."""
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "d4rl_cache"))
+    monkeypatch.setenv("no_proxy", "127.0.0.1,localhost")
+    monkeypatch.setenv("NO_PROXY", "127.0.0.1,localhost")
 
 
 # ---------------------------------------------------------------------------------------------

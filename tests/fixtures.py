@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 from pathlib import Path
 
 import h5py
@@ -154,6 +155,26 @@ def write_robomimic(path: Path, demos, env_args: dict | str, total: int | None =
     return path
 
 
+def one_line(excinfo) -> str:
+    """The message of a raised error, checked to be one line."""
+    message = str(excinfo.value)
+    assert message and "\n" not in message, repr(message)
+    return message
+
+
+def rewrite_object(src: Path, dst: Path, change) -> Path:
+    """A copy of the robomimic file `src` at `dst` whose `object` observations are `change(object)`."""
+    shutil.copy(src, dst)
+    with h5py.File(dst, "r+") as f:
+        for demo in f["data"]:
+            for part in ("obs", "next_obs"):
+                group = f["data"][demo][part]
+                obj = change(group["object"][()])
+                del group["object"]
+                group.create_dataset("object", data=obj)
+    return dst
+
+
 # ---------------------------------------------------------------------------------------------
 # Files made in the real simulators
 # ---------------------------------------------------------------------------------------------
@@ -290,48 +311,6 @@ def read_evals(run_dir) -> list[dict]:
 def numbers(rows) -> list[dict]:
     """evals.csv rows without the wall-clock column (what must repeat exactly)."""
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
-
-
-# ---------------------------------------------------------------------------------------------
-# Benchmarks: training speed over a long run, per data family
-# ---------------------------------------------------------------------------------------------
-
-
-def training_drift(module, paths, steps=6000, first=1000, **args):
-    """Print grad steps/s of `module.main` (a script of algos/) over its first `first` steps and over
-    `steps` steps on each file in `paths`, with `args` overriding the script's defaults (the same
-    net everywhere), and each file's `steps` rate as a ratio to the first file's (target >= 0.8).
-    A rate that falls from the first to the whole run is a slowdown that builds up (denormals did)."""
-    import tempfile
-
-    rates = {}
-    for path in paths:
-        row = []
-        for n in (first, steps):
-            with tempfile.TemporaryDirectory() as tmp:
-                run = module.Args(
-                    **{"device": "cpu", **args},
-                    dataset=str(path),
-                    epochs=1,
-                    steps_per_epoch=n,
-                    final_eval_episodes=1,
-                    eval_envs=1,
-                    eval_workers=0,
-                    run_dir=f"{tmp}/run",
-                )
-                row.append(module.main(run)["grad_steps_per_s"])
-        rates[path] = row
-    base = rates[paths[0]][1]
-    print(
-        f"\n{module.__name__}.py training over {steps} steps "
-        f"({', '.join(f'{k}={v}' for k, v in args.items()) or 'defaults'}):"
-    )
-    for path, (start, whole) in rates.items():
-        print(
-            f"  {Path(path).stem:>22}: first {first} steps {start:8.1f} steps/s, all {steps} {whole:8.1f} steps/s "
-            f"(whole/first {whole / start:.2f}), vs {Path(paths[0]).stem} {whole / base:.2f}"
-        )
-    return rates
 
 
 def wandb_records(path) -> list:

@@ -1,5 +1,6 @@
-"""Bad input found late (after the file opened) through each script as a user runs it: exit 1, one
-line starting `error:`, and no run folder or checkpoint left behind."""
+"""Bad input through each script as a user runs it, found before the file is opened (an unknown name,
+no such file) or late (after it opened): exit 1, one line starting `error:`, and no run folder or
+checkpoint left behind. Refused before anything is read, the line is all that is printed."""
 
 import subprocess
 import sys
@@ -7,8 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures import d4rl_arrays, make_lift_file, write_d4rl
-from test_common import _rewrite_object
+from fixtures import d4rl_arrays, make_lift_file, rewrite_object, write_d4rl
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ["bc", "fbc", "cql", "dt", "fdt"]
@@ -20,10 +20,13 @@ def bad_files(tmp_path_factory, d4rl_file, robomimic_file):
     arrays = d4rl_arrays([30, 30], ["terminal", "timeout"])
     arrays["observations"][7, 3] = np.nan
     flip = lambda obj: np.concatenate([obj[:, :7], -obj[:, 7:10], obj[:, 10:]], axis=1)  # noqa: E731 (robosuite 1.4's vector)
+    missing = root / "missing.hdf5"
     return {
+        "unknown": ("nope", [], "unknown dataset 'nope'"),
+        "missing": (missing, [], f"no such file: {missing}"),
         "nan": (write_d4rl(root / "hopper_nan.hdf5", **arrays), [], "holds NaN or inf"),
         "env": (d4rl_file, ["--env", "HalfCheetah-v4"], "pass the right --env"),
-        "layout14": (_rewrite_object(robomimic_file, root / "lift_flipped.hdf5", flip), [], "robosuite 1.5"),
+        "layout14": (rewrite_object(robomimic_file, root / "lift_flipped.hdf5", flip), [], "robosuite 1.5"),
         "no_success": (make_lift_file(root / "lift_failed.hdf5", successes={}), [], "no successful trajectory"),
         "top_percent": (d4rl_file, ["--top-percent", "150"], "--top-percent must be in (0, 100]"),
         "top_percent_robomimic": (robomimic_file, ["--top-percent", "50"], "the successful trajectories are kept"),
@@ -33,8 +36,9 @@ def bad_files(tmp_path_factory, d4rl_file, robomimic_file):
 
 
 # robosuite's check is common.py's, the same for every script: two scripts carry it (a robosuite env takes seconds)
+EARLY = ("unknown", "missing")
 CASES = (
-    [(s, c) for s in SCRIPTS for c in ("nan", "env")]
+    [(s, c) for s in SCRIPTS for c in (*EARLY, "nan", "env")]
     + [("bc", "layout14"), ("dt", "layout14")]
     + [("dt", "dense_on_sparse"), ("dt", "context_len"), ("fdt", "context_len")]
     + [(s, c) for s in ("fbc", "fdt") for c in ("no_success", "top_percent", "top_percent_robomimic")]
@@ -42,7 +46,7 @@ CASES = (
 
 
 @pytest.mark.parametrize("script, case", CASES)
-def test_late_bad_input_is_one_line_and_leaves_nothing(script, case, bad_files, tmp_path):
+def test_bad_input_is_one_line_and_leaves_nothing(script, case, bad_files, tmp_path):
     path, extra, expected = bad_files[case]
     run = tmp_path / "run"
     result = subprocess.run(
@@ -68,5 +72,9 @@ def test_late_bad_input_is_one_line_and_leaves_nothing(script, case, bad_files, 
     assert result.returncode == 1, result.stderr[-2000:]
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and expected in errors[0], result.stderr[-2000:]
+    if case in EARLY:
+        assert result.stderr == errors[0] + "\n"
+    if case == "missing":
+        assert errors[0] == f"error: {expected}"
     assert "Traceback" not in result.stderr
     assert not run.exists()

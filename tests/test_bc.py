@@ -1,12 +1,6 @@
-"""bc.py and fbc.py end to end in the real simulators, the filter, resume, determinism, NaN guard."""
+"""bc.py and fbc.py end to end in the real simulators, the filter, determinism (run management: test_runs.py)."""
 
 import json
-import os
-import re
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import bc
@@ -14,7 +8,7 @@ import fbc
 import numpy as np
 import pytest
 import torch
-from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
+from fixtures import numbers, read_evals
 
 import common
 
@@ -153,78 +147,6 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
 
 
-@pytest.mark.parametrize("name", ["bc", "fbc"])
-def test_resume_after_kill_equals_uninterrupted(name, d4rl_file, tmp_path):
-    common_args = [
-        "--dataset",
-        str(d4rl_file),
-        "--device",
-        "cpu",
-        "--epochs",
-        "6",
-        "--steps-per-epoch",
-        "60",
-        "--eval-every",
-        "1",
-        "--eval-episodes",
-        "2",
-        "--final-eval-episodes",
-        "2",
-        "--eval-envs",
-        "2",
-    ]
-    script = [sys.executable, str(ROOT / "algos" / f"{name}.py")]
-    subprocess.run(script + common_args + ["--run-dir", str(tmp_path / "full")], check=True, capture_output=True)
-
-    run = tmp_path / "killed"
-    proc = subprocess.Popen(
-        script + common_args + ["--run-dir", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
-    deadline = time.time() + 120
-    while not ((run / "evals.csv").exists() and len(read_evals(run)) >= 2) and time.time() < deadline:
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
-    assert proc.wait() == -signal.SIGKILL
-    assert not (run / "summary.json").exists()
-    done_before_kill = len(read_evals(run))
-    before_kill = read_evals(run)
-    assert done_before_kill < 6
-
-    resumed = subprocess.run(script + common_args + ["--run-dir", str(run), "--resume"], capture_output=True, text=True)
-    assert resumed.returncode == 0, resumed.stderr
-    # it continued, not restarted (a restart gives the same numbers: the runs are seeded): it names the
-    # epoch it continued after, and the rows written before the kill keep their wall-clock times
-    continued_after = int(re.search(r"resuming \S+ after epoch (\d+)", resumed.stdout).group(1))
-    assert 1 <= continued_after <= len(before_kill)
-    assert [r["wall_s"] for r in read_evals(run)[:continued_after]] == [
-        r["wall_s"] for r in before_kill[:continued_after]
-    ]
-    assert numbers(read_evals(run)) == numbers(read_evals(tmp_path / "full"))
-    full, again = (json.loads((d / "summary.json").read_text()) for d in (tmp_path / "full", run))
-    assert (full["best_score"], full["final_score"]) == (again["best_score"], again["final_score"])
-
-
-def test_existing_run_needs_resume(d4rl_file, tmp_path):
-    bc.main(tiny(bc, d4rl_file, tmp_path / "run", epochs=1))
-    with pytest.raises(SystemExit, match="--resume"):
-        bc.main(tiny(bc, d4rl_file, tmp_path / "run", epochs=1))
-
-
-def test_nan_loss_stops_with_the_step_and_keeps_last_checkpoint(tmp_path):
-    arrays = d4rl_arrays([50] * 40, ["timeout"] * 40, seed=3)
-    arrays["actions"][[234, 700, 1234, 1500, 1900]] = 3e38  # finite, but the squared error overflows to inf
-    path = write_d4rl(tmp_path / "hopper_overflow.hdf5", **arrays)
-    with pytest.raises(SystemExit) as exit_info:
-        bc.main(tiny(bc, path, tmp_path / "run", epochs=200, steps_per_epoch=1, eval_episodes=1, eval_envs=1))
-    message = str(exit_info.value)
-    assert "loss became inf at gradient step" in message and "last good checkpoint" in message
-    bad_step = int(message.split("gradient step ")[1].split(";")[0])
-    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-    assert 0 < ckpt["epoch"] < bad_step  # the checkpoint is from before the bad step
-    assert all(torch.isfinite(v).all() for v in ckpt["actor"].values())
-    assert not (tmp_path / "run" / "summary.json").exists()
-
-
 @pytest.mark.parametrize(
     "dataset, expected",
     [
@@ -232,25 +154,6 @@ def test_nan_loss_stops_with_the_step_and_keeps_last_checkpoint(tmp_path):
         ("/no/such/file.hdf5", "no such file"),
     ],
 )
-def test_script_bad_input_is_one_line(dataset, expected, tmp_path):
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "algos" / "fbc.py"), "--dataset", dataset, "--run-dir", str(tmp_path / "run")],
-        capture_output=True,
-        text=True,
-    )
-    assert result.returncode == 1
-    assert result.stderr.strip().count("\n") == 0 and result.stderr.startswith("error: ") and expected in result.stderr
-    assert not (tmp_path / "run").exists()
-
-
-def test_track_logs_to_wandb_offline(d4rl_file, tmp_path, monkeypatch):
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    monkeypatch.setenv("WANDB_SILENT", "true")
-    bc.main(tiny(bc, d4rl_file, tmp_path / "run", epochs=1, track=True))
-    runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
-    assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
-
-
 @pytest.mark.parametrize("name", ["bc", "fbc", "cql", "dt", "fdt"])
 def test_every_script_flushes_subnormal_floats(name, d4rl_file, tmp_path):
     """Subnormal floats (robomimic states near 0 drive weights and Adam's state there) are many times

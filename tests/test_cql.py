@@ -1,12 +1,6 @@
-"""cql.py end to end in the real simulators, the conservative penalty, resume, determinism, NaN guard."""
+"""cql.py end to end in the real simulators, the conservative penalty, determinism (run management: test_runs.py)."""
 
 import json
-import os
-import re
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -14,7 +8,6 @@ import cql
 import numpy as np
 import pytest
 import torch
-import tyro
 from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
 
 import common
@@ -219,115 +212,3 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
     states = [torch.load(tmp_path / n / "checkpoint.pt", weights_only=False)["agent"] for n in "ab"]
     for net in ("actor", "critic", "target_critic"):
         assert all(torch.equal(states[0][net][k], states[1][net][k]) for k in states[0][net])
-
-
-def test_resume_after_kill_equals_uninterrupted(d4rl_file, tmp_path):
-    common_args = [
-        "--dataset",
-        str(d4rl_file),
-        "--device",
-        "cpu",
-        "--epochs",
-        "5",
-        "--steps-per-epoch",
-        "30",
-        "--batch-size",
-        "32",
-        "--actor-hidden-dims",
-        "32",
-        "32",
-        "--critic-hidden-dims",
-        "32",
-        "32",
-        "--eval-every",
-        "1",
-        "--eval-episodes",
-        "2",
-        "--final-eval-episodes",
-        "2",
-        "--eval-envs",
-        "2",
-    ]
-    script = [sys.executable, str(ROOT / "algos" / "cql.py")]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    # the uninterrupted run in this process (1 thread, as the subprocesses), the interrupted one as a user's
-    cql.main(tyro.cli(cql.Args, args=common_args + ["--run-dir", str(tmp_path / "full")]))
-
-    run = tmp_path / "killed"
-    proc = subprocess.Popen(
-        script + common_args + ["--run-dir", str(run)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env
-    )
-    deadline = time.time() + 120
-    while not ((run / "evals.csv").exists() and len(read_evals(run)) >= 2) and time.time() < deadline:
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    assert proc.wait() == -signal.SIGKILL
-    assert not (run / "summary.json").exists()
-    assert len(read_evals(run)) < 5
-    before_kill = read_evals(run)
-
-    resumed = subprocess.run(
-        script + common_args + ["--run-dir", str(run), "--resume"], capture_output=True, text=True, env=env
-    )
-    assert resumed.returncode == 0, resumed.stderr
-    # it continued, not restarted (a restart gives the same numbers: the runs are seeded): it names the
-    # epoch it continued after, and the rows written before the kill keep their wall-clock times
-    continued_after = int(re.search(r"resuming \S+ after epoch (\d+)", resumed.stdout).group(1))
-    assert 1 <= continued_after <= len(before_kill)
-    assert [r["wall_s"] for r in read_evals(run)[:continued_after]] == [
-        r["wall_s"] for r in before_kill[:continued_after]
-    ]
-    assert numbers(read_evals(run)) == numbers(read_evals(tmp_path / "full"))
-    full, again = (torch.load(d / "checkpoint.pt", weights_only=False)["agent"] for d in (tmp_path / "full", run))
-    assert all(torch.equal(full["critic"][k], again["critic"][k]) for k in full["critic"])
-
-
-def test_existing_run_needs_resume(d4rl_file, tmp_path):
-    cql.main(tiny(d4rl_file, tmp_path / "run", epochs=1))
-    with pytest.raises(SystemExit, match="--resume"):
-        cql.main(tiny(d4rl_file, tmp_path / "run", epochs=1))
-
-
-def test_nan_loss_stops_with_the_step_and_keeps_last_checkpoint(tmp_path):
-    arrays = d4rl_arrays([50] * 40, ["timeout"] * 40, seed=3)
-    arrays["rewards"][[1234, 1789]] = 3e38  # two trajectories whose sparse return is finite, its squared TD error not
-    path = write_d4rl(tmp_path / "hopper_overflow.hdf5", **arrays)
-    with pytest.raises(SystemExit) as exit_info:
-        cql.main(
-            tiny(
-                path,
-                tmp_path / "run",
-                epochs=300,
-                steps_per_epoch=1,
-                eval_episodes=1,
-                final_eval_episodes=1,
-                eval_envs=1,
-            )
-        )
-    message = str(exit_info.value)
-    assert "loss became inf (qf1_loss) at gradient step" in message and "last good checkpoint" in message
-    bad_step = int(message.split("gradient step ")[1].split(";")[0])
-    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-    assert 0 < ckpt["epoch"] < bad_step  # the checkpoint is from before the bad step
-    assert all(torch.isfinite(v).all() for net in ("actor", "critic") for v in ckpt["agent"][net].values())
-    assert not (tmp_path / "run" / "summary.json").exists()
-
-
-def test_script_bad_input_is_one_line(tmp_path):
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "algos" / "cql.py"), "--dataset", "nope", "--run-dir", str(tmp_path / "run")],
-        capture_output=True,
-        text=True,
-    )
-    assert result.returncode == 1
-    assert result.stderr.strip().count("\n") == 0 and result.stderr.startswith("error: ")
-    assert "unknown dataset 'nope'" in result.stderr
-    assert not (tmp_path / "run").exists()
-
-
-def test_track_logs_to_wandb_offline(d4rl_file, tmp_path, monkeypatch):
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    monkeypatch.setenv("WANDB_SILENT", "true")
-    cql.main(tiny(d4rl_file, tmp_path / "run", epochs=1, track=True))
-    runs = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
-    assert len(runs) == 1 and list(runs[0].glob("*.wandb"))

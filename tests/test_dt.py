@@ -3,7 +3,6 @@ windows, batched evaluation, and tiny end-to-end runs on the D4RL and robomimic 
 
 import csv
 import json
-import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -17,7 +16,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "algos"))
 import dt  # noqa: E402
 import fdt  # noqa: E402
-from fixtures import wandb_history  # noqa: E402
 
 import common  # noqa: E402
 
@@ -430,65 +428,6 @@ def test_same_seed_same_run(uninterrupted, d4rl_file, tmp_path):
         assert torch.equal(weights(tmp_path / "run")[key], value), key
 
 
-@pytest.mark.parametrize("module", [dt, fdt], ids=["dt", "fdt"])
-def test_resume_equals_uninterrupted(module, uninterrupted, d4rl_file, tmp_path, monkeypatch, capsys):
-    args = short_run(module, d4rl_file, tmp_path / "run")
-    save_atomic = module.save_atomic
-
-    class Killed(Exception):
-        pass
-
-    def save_then_die(path, write):  # the run is killed right after its first checkpoint
-        save_atomic(path, write)
-        if path.name == "checkpoint.pt":
-            raise Killed
-
-    monkeypatch.setattr(module, "save_atomic", save_then_die)
-    with pytest.raises(Killed):
-        module.main(args)
-    assert len(read_evals(tmp_path / "run")) == 1
-    wall_before_kill = open(tmp_path / "run" / "evals.csv").read().splitlines()[1].split(",")[2]
-    monkeypatch.setattr(module, "save_atomic", save_atomic)
-    with pytest.raises(SystemExit, match="--resume"):
-        module.main(args)
-    args.resume = True
-    capsys.readouterr()
-    module.main(args)
-    # it continued after epoch 1 (a restart would give the same seeded numbers), keeping epoch 1's row as written
-    assert f"resuming {tmp_path / 'run'} after epoch 1" in capsys.readouterr().out
-    assert open(tmp_path / "run" / "evals.csv").read().splitlines()[1].split(",")[2] == wall_before_kill
-    assert read_evals(tmp_path / "run") == read_evals(uninterrupted(module))
-    for key, value in weights(uninterrupted(module)).items():
-        assert torch.equal(weights(tmp_path / "run")[key], value), key
-
-
-def test_nan_loss_exits_naming_the_step(d4rl_file, tmp_path, monkeypatch):
-    action_loss, calls = dt.action_loss, []
-
-    def nan_at_step_5(*args):
-        calls.append(1)
-        return action_loss(*args) * (float("nan") if len(calls) == 5 else 1.0)
-
-    monkeypatch.setattr(dt, "action_loss", nan_at_step_5)
-    with pytest.raises(
-        SystemExit, match="loss became nan at gradient step 5; the last good checkpoint is .*checkpoint.pt"
-    ):
-        dt.main(tiny_args(dt, d4rl_file, tmp_path / "run"))  # 3 steps per epoch: step 5 is in epoch 2
-    assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)["epoch"] == 1  # epoch 1's, before the NaN
-
-
-def test_dataset_error_is_one_line(tmp_path):
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "algos" / "dt.py"), "--dataset", str(tmp_path / "missing.hdf5")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert result.returncode == 1
-    assert result.stderr.strip().splitlines()[-1] == f"error: no such file: {tmp_path / 'missing.hdf5'}"
-    assert "Traceback" not in result.stderr
-
-
 def test_fdt_is_dt_plus_the_fbc_filter():
     """`diff algos/dt.py algos/fdt.py` shows only the module docstring and fbc.py's filter."""
     dt_src, fdt_src, fbc_src = ((ROOT / "algos" / f).read_text() for f in ("dt.py", "fdt.py", "fbc.py"))
@@ -506,14 +445,3 @@ def test_fdt_is_dt_plus_the_fbc_filter():
         assert piece in fbc_src and body.count(piece) == 1
         body = body.replace(piece, "")
     assert body == dt_src.split('"""', 2)[2]
-
-
-def test_track_logs_to_wandb_offline(d4rl_file, tmp_path, monkeypatch):
-    monkeypatch.setenv("WANDB_MODE", "offline")
-    monkeypatch.setenv("WANDB_SILENT", "true")
-    dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", epochs=1, track=True))
-    files = list((tmp_path / "run" / "wandb").glob("offline-run-*/run-*.wandb"))
-    assert len(files) == 1
-    (row,) = read_evals(tmp_path / "run")
-    logged = wandb_history(files[0])[int(row["step"])]
-    assert logged["charts/score"] == float(row["score"]) and logged["charts/return_mean"] == float(row["return_mean"])

@@ -5,9 +5,9 @@ trajectories of 1000 steps ending in timeouts, one in 8 cut short by a terminal)
 folder, loads it `--repeats` times and prints the seconds against the target. Exit status 1 if
 the best time misses the target.
 
-    python tests/bench_load.py [--transitions 2000000] [--repeats 3] [--target 3.0]
+    python benchmarks/bench_load.py [--transitions 2000000] [--repeats 3] [--target 3.0]
 
-Not collected by pytest (its name does not start with test_).
+Not collected by pytest (benchmarks/ is outside its testpaths, and no name here starts with test_).
 """
 
 from __future__ import annotations

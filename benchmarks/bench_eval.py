@@ -1,7 +1,7 @@
 """Benchmark of evaluation in worker processes (run by hand, not by pytest): prints numbers and
 ratios measured in one run.
 
-    python tests/bench_eval.py [--datasets PATH ...] [--episodes 50] [--workers 0 1 2] [--train-steps 3000]
+    python benchmarks/bench_eval.py [--datasets PATH ...] [--episodes 50] [--workers 0 1 2] [--train-steps 3000]
 
 For each dataset (default: the shared Hopper medium-replay, Lift and Can files) an FBC policy is
 trained for `--train-steps` steps, then `--episodes` episodes (50 envs at once, as the scripts do)

@@ -1,6 +1,6 @@
 """Speed of algos/dt.py: gradient steps/s and batched-evaluation speed-up. Prints numbers; asserts nothing.
 
-    python tests/bench_dt.py [--dataset PATH] [--device cpu|cuda] [--batch-size 512] [--context-len 20]
+    python benchmarks/bench_dt.py [--dataset PATH] [--device cpu|cuda] [--batch-size 512] [--context-len 20]
                              [--run-dir runs/dt__hopper_medium_replay__s0]
 
 1. Gradient steps/s at the paper's config (batch 512, K = 20) of the full training step of dt.py
@@ -31,7 +31,7 @@ import torch.nn as nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import dt  # noqa: E402
-from fixtures import training_drift  # noqa: E402
+from drift import training_drift  # noqa: E402
 
 import common  # noqa: E402
 

@@ -1,6 +1,6 @@
 """Benchmark of cql.py's gradient step (run by hand, not by pytest): grad steps/s at the paper's batch size.
 
-    python tests/bench_cql.py [--steps N] [--batch-size 2048] [--threads 1 2 ...]
+    python benchmarks/bench_cql.py [--steps N] [--batch-size 2048] [--threads 1 2 ...]
 
 Times `cql.CQL.update` (the step `cql.py`'s loop runs, batch indexing included) with the paper's
 defaults for each benchmark: Hopper shapes (11-dim state, 3-dim action, D4RL settings) and Lift
@@ -23,7 +23,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import cql  # noqa: E402
-from fixtures import training_drift  # noqa: E402
+from drift import training_drift  # noqa: E402
 
 HOPPER = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "hopper_medium_replay.hdf5"
 

@@ -1,6 +1,6 @@
 """Benchmark of bc.py (run by hand, not by pytest): prints numbers and ratios measured in one run.
 
-    python tests/bench_bc.py [path/to/hopper_file.hdf5]
+    python benchmarks/bench_bc.py [path/to/hopper_file.hdf5]
 
 1. grad steps/s of bc.py's training loop vs a bare loop (same net, same batch size, batches made
    beforehand, forward/backward/step only); target ratio >= 0.9.
@@ -23,7 +23,7 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "algos"))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bc  # noqa: E402
-from fixtures import training_drift  # noqa: E402
+from drift import training_drift  # noqa: E402
 
 import common  # noqa: E402
 
