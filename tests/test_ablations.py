@@ -213,6 +213,7 @@ def test_a_bad_data_fraction_is_refused_before_a_download(monkeypatch):
         common.load_dataset("hopper-medium", data_fraction=0.0)
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_dense_robomimic_dt_targets_the_best_demo_return(robomimic_dense_file, tmp_path):
     """Shaped robomimic returns have no published target: DT aims at the data's best trajectory
     return, which also scales the returns-to-go into [0, 1]."""

@@ -43,9 +43,23 @@ CASES = (
     + [("dt", "dense_on_sparse"), ("dt", "context_len"), ("fdt", "context_len")]
     + [(s, c) for s in ("fbc", "fdt") for c in ("no_success", "top_percent", "top_percent_robomimic")]
 )
+# the fast tier runs each refusal through one script (every script carries one); the full suite runs them all
+FAST = {
+    ("cql", "unknown"),
+    ("dt", "missing"),
+    ("bc", "nan"),
+    ("fdt", "env"),
+    ("dt", "dense_on_sparse"),
+    ("fdt", "context_len"),
+    ("fbc", "no_success"),
+    ("fdt", "top_percent"),
+    ("fbc", "top_percent_robomimic"),
+}
 
 
-@pytest.mark.parametrize("script, case", CASES)
+@pytest.mark.parametrize(
+    "script, case", [pytest.param(*case, marks=() if case in FAST else pytest.mark.slow) for case in CASES]
+)
 def test_bad_input_is_one_line_and_leaves_nothing(script, case, bad_files, tmp_path):
     path, extra, expected = bad_files[case]
     run = tmp_path / "run"

@@ -54,6 +54,7 @@ def test_d4rl_end_to_end_in_hopper(module, d4rl_file, tmp_path):
     assert (tmp_path / "run" / "checkpoint.pt").exists()
 
 
+@pytest.mark.slow  # robosuite episodes
 @pytest.mark.parametrize("module", [bc, fbc])
 def test_robomimic_end_to_end_in_lift(module, robomimic_file, tmp_path):
     summary = module.main(tiny(module, robomimic_file, tmp_path / "run", epochs=1, final_eval_episodes=1, eval_envs=1))
@@ -147,13 +148,6 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
 
 
-@pytest.mark.parametrize(
-    "dataset, expected",
-    [
-        ("nope", "unknown dataset 'nope'"),
-        ("/no/such/file.hdf5", "no such file"),
-    ],
-)
 @pytest.mark.parametrize("name", ["bc", "fbc", "cql", "dt", "fdt"])
 def test_every_script_flushes_subnormal_floats(name, d4rl_file, tmp_path):
     """Subnormal floats (robomimic states near 0 drive weights and Adam's state there) are many times

@@ -207,6 +207,7 @@ def test_a_missing_script_is_refused_in_a_real_run(tmp_path):
     assert proc.returncode == 2 and "no script" in proc.stderr and not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow  # a sweep, stopped by a signal
 def test_tiny_sweep_skips_finished_runs_and_resumes_an_interrupted_one(tmp_path, d4rl_file):
     env = {
         "ALGOS": "bc fbc",
@@ -275,6 +276,7 @@ def test_tiny_sweep_skips_finished_runs_and_resumes_an_interrupted_one(tmp_path,
     assert log[stopped_at:].split("\n", 2)[1].startswith("=== ")  # nothing wrote after the stop: no orphan
 
 
+@pytest.mark.slow  # a sweep
 def test_a_failed_run_is_reported_with_its_log_and_does_not_stop_the_others(tmp_path, d4rl_file):
     bad = tmp_path / "hopper_broken.hdf5"  # not an HDF5 file: the script exits 1 with a one-line error
     bad.write_bytes(b"not an hdf5 file")
@@ -287,6 +289,7 @@ def test_a_failed_run_is_reported_with_its_log_and_does_not_stop_the_others(tmp_
     assert (tmp_path / "runs" / "bc__hopper_tiny__s0" / "summary.json").exists()
 
 
+@pytest.mark.slow  # a sweep
 def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
     # the interpreter named in PYTHON records where each run was placed and when it ran, around the real one
     wrapper = tmp_path / "python"

@@ -179,7 +179,7 @@ def _play_policy(envs, seeds, steps, act_dim, seed=0):
     return trail, envs.returns.copy(), envs.successes.copy()
 
 
-@pytest.mark.parametrize("layout", ["d4rl", "robomimic"])
+@pytest.mark.parametrize("layout", ["d4rl", pytest.param("robomimic", marks=pytest.mark.slow)])  # robosuite episodes
 def test_eval_workers_play_the_same_episodes_as_this_process(layout, d4rl_file, robomimic_file):
     """Envs stepped in 2 worker processes (env i in worker i % 2) give the same episodes as in this
     process, for a full round and for a round with fewer seeds than envs."""
@@ -290,6 +290,7 @@ def test_a_robosuite_14_controller_config_plays_as_its_15_form():
     assert np.abs(trails[0][-1] - trails[0][0]).max() > 1e-3  # the actions moved the robot
 
 
+@pytest.mark.slow  # robosuite episodes (400 steps)
 def test_robosuite_episodes_end_at_success_and_at_the_horizon_and_success_is_latched():
     env = common.RobosuiteEnv(lift_env_args())
     # the horizon: 400 steps of holding still, truncated on the last one only, never a success

@@ -77,6 +77,7 @@ def test_d4rl_end_to_end_in_hopper(d4rl_file, tmp_path):
     assert ckpt["agent"]["log_alpha_prime"] == 1.0  # the Lagrange multiplier is not
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_robomimic_end_to_end_in_lift(robomimic_file, tmp_path):
     args = tiny(
         robomimic_file,

@@ -340,6 +340,7 @@ def test_tiny_run_d4rl(module, d4rl_file, tmp_path):
     assert summary["num_trajectories"] == (17 if module is dt else 2)  # fdt: ceil(10% of 17)
 
 
+@pytest.mark.slow  # robosuite episodes
 @pytest.mark.parametrize("module", [dt, fdt], ids=["dt", "fdt"])
 def test_tiny_run_robomimic(module, robomimic_file, tmp_path):
     args = tiny_args(module, robomimic_file, tmp_path / "run", eval_episodes=1, final_eval_episodes=1, eval_envs=1)
@@ -356,6 +357,7 @@ def test_tiny_run_robomimic(module, robomimic_file, tmp_path):
     np.testing.assert_allclose(weights(tmp_path / "run")["obs_mean"].numpy(), data.observations.mean(0), rtol=1e-5)
 
 
+@pytest.mark.slow  # robosuite episodes
 @pytest.mark.parametrize("module", [dt, fdt], ids=["dt", "fdt"])
 def test_timesteps_past_the_longest_trajectory_act_as_its_last(module, robomimic_file, tmp_path):
     """The demos have 15 steps and evaluation runs to 400: from timestep 14 on the action is the one

@@ -125,6 +125,7 @@ def test_the_report_lists_minari_datasets_in_their_own_table(minari_root, tmp_pa
     assert "| `test_hopper_random-v0` |" in md and "Table 1" not in md
 
 
+@pytest.mark.slow  # waits out huggingface_hub's retries before the error
 def test_a_missing_minari_dataset_without_network_is_one_line(minari_root, tmp_path):
     result = subprocess.run(
         [

@@ -19,6 +19,8 @@ import pytest
 from fixtures import numbers, read_evals
 from test_benchmark import ROOT, bench
 
+pytestmark = pytest.mark.slow  # SLURM
+
 # Long enough to be caught mid-run (a checkpoint every epoch), short enough for CI
 BUDGET = [
     "--epochs",

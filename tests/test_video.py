@@ -32,7 +32,10 @@ def frames_of(path):
     return frames, reader.get_meta_data()["fps"]
 
 
-@pytest.mark.parametrize("benchmark, workers", [("d4rl", 0), ("robomimic", 1)])
+@pytest.mark.parametrize(
+    "benchmark, workers",
+    [("d4rl", 0), pytest.param("robomimic", 1, marks=pytest.mark.slow)],  # robosuite episodes
+)
 def test_the_first_env_records_its_episode(benchmark, workers, d4rl_file, robomimic_file, tmp_path):
     data = common.load_dataset(str(d4rl_file if benchmark == "d4rl" else robomimic_file))
     steps, video = play_and_save(data, tmp_path / "videos" / "0.mp4", workers)
