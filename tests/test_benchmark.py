@@ -476,6 +476,7 @@ def assert_parses(cmd):
         sys.path.remove(str(ROOT / "algos"))
 
 
+@pytest.mark.slow  # a pip install
 def test_the_scripts_run_from_outside_the_checkout_on_a_non_editable_install(tmp_path, d4rl_file):
     """README: `python algos/<x>.py` finds `common` once the project is installed, editable or not.
     Here a non-editable copy (pip install --no-deps --target) comes first on the path, and the

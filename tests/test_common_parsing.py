@@ -419,7 +419,10 @@ def test_fixture_env_args_are_the_shared_files():
         assert f["data"].attrs["env_args"] == LIFT_ENV_ARGS_JSON
 
 
-@pytest.mark.parametrize("stem", list(SHARED))
+@pytest.mark.parametrize(
+    "stem",
+    [pytest.param(s, marks=pytest.mark.slow) if SHARED[s][2] else s for s in SHARED],  # robosuite: slow
+)
 def test_shared_dataset_loads_and_its_env_steps(stem):
     path = shared_dataset(stem)
     transitions, trajectories, successes = SHARED[stem]

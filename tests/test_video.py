@@ -32,10 +32,8 @@ def frames_of(path):
     return frames, reader.get_meta_data()["fps"]
 
 
-@pytest.mark.parametrize(
-    "benchmark, workers",
-    [("d4rl", 0), pytest.param("robomimic", 1, marks=pytest.mark.slow)],  # robosuite episodes
-)
+@pytest.mark.slow  # episodes rendered offscreen, on the CPU here
+@pytest.mark.parametrize("benchmark, workers", [("d4rl", 0), ("robomimic", 1)])
 def test_the_first_env_records_its_episode(benchmark, workers, d4rl_file, robomimic_file, tmp_path):
     data = common.load_dataset(str(d4rl_file if benchmark == "d4rl" else robomimic_file))
     steps, video = play_and_save(data, tmp_path / "videos" / "0.mp4", workers)
@@ -47,6 +45,7 @@ def test_the_first_env_records_its_episode(benchmark, workers, d4rl_file, robomi
     assert fps == (125 if benchmark == "d4rl" else common.ROBOSUITE_CONTROL_FREQ)
 
 
+@pytest.mark.slow  # episodes rendered offscreen, on the CPU here
 def test_a_run_with_capture_video_writes_one_video_per_evaluation(d4rl_file, tmp_path):
     bc.main(
         tiny(bc, d4rl_file, tmp_path / "run", capture_video=True, eval_episodes=1, final_eval_episodes=1, eval_envs=1)
