@@ -41,7 +41,7 @@ def shared_dataset(stem: str) -> Path:
 
 # env_args of SHARED_DATASETS/lift_mg_like.hdf5 (robosuite 1.5.2, Panda, OSC_POSE composite
 # controller, 20 Hz), copied verbatim so the fixtures do not need the shared folder;
-# test_common checks that it still equals the shared file's.
+# test_common_parsing checks that it still equals the shared file's.
 LIFT_ENV_ARGS_JSON = (
     '{"env_name": "Lift", "type": 1, "env_version": "1.5.2", "env_kwargs": {"robots": ["Panda"], '
     '"controller_configs": {"type": "BASIC", "body_parts": {"right": {"type": "OSC_POSE", "input_max": 1, '

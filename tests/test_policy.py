@@ -159,8 +159,18 @@ def assert_one_error_line(result, expected):
     assert "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("script", SCRIPTS)
-@pytest.mark.parametrize("kind", ["pickled_code", "older_version"])
+# the fast tier refuses each kind through one script; the full suite through all five
+REFUSED_FAST = {("pickled_code", "bc"), ("older_version", "dt")}
+
+
+@pytest.mark.parametrize(
+    "kind, script",
+    [
+        pytest.param(k, s, marks=() if (k, s) in REFUSED_FAST else pytest.mark.slow)
+        for k in ("pickled_code", "older_version")
+        for s in SCRIPTS
+    ],
+)
 def test_resume_refuses_a_checkpoint_with_pickled_objects(script, kind, trained, d4rl_file, tmp_path):
     run, marker = tmp_path / "run", tmp_path / "marker"
     run.mkdir()
@@ -251,6 +261,7 @@ def test_dt_evaluates_each_target_return_on_the_same_episodes(trained):
     assert both["per_target"][1]["returns"] == alone["returns"] and both["per_target"][1]["scores"] == alone["scores"]
 
 
+@pytest.mark.slow  # robosuite episodes
 def test_evaluate_repeats_a_robomimic_training_evaluation_with_workers(robomimic_file, tmp_path):
     run = tmp_path / "run"
     bc.main(tiny_args("bc", robomimic_file, run, epochs=1, final_eval_episodes=2, eval_workers=1))
@@ -260,6 +271,7 @@ def test_evaluate_repeats_a_robomimic_training_evaluation_with_workers(robomimic
     assert result["mean"] == float(row["score"]) and np.mean(result["returns"]) == float(row["return_mean"])
 
 
+@pytest.mark.slow  # episodes rendered offscreen, on the CPU here
 def test_evaluate_captures_a_video_beside_the_policy(trained, tmp_path):
     folder = tmp_path / "run"
     folder.mkdir()

@@ -212,7 +212,7 @@ def test_the_registry_is_common_pys():
 
 
 @pytest.mark.parametrize("module", [dt, fdt])
-@pytest.mark.parametrize("data", ["d4rl_file", "robomimic_file"])
+@pytest.mark.parametrize("data", ["d4rl_file", pytest.param("robomimic_file", marks=pytest.mark.slow)])  # robosuite
 def test_the_paper_k_is_the_scripts_default(module, data, request, tmp_path):
     """What a DT run records as its K when none is given is the K the report calls the paper's."""
     path = request.getfixturevalue(data)
