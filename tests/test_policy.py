@@ -291,9 +291,24 @@ BAD_CASES = (
     + [(s, c) for s in ("bc", "dt") for c in ("missing_file", "missing_folder", "old_run", "sizes", "resume")]
     + [("cql", "not_a_policy"), ("fdt", "not_a_policy")]
 )
+# the fast tier runs each refusal through one script (every script carries one); the full suite runs them all
+FAST_BAD_CASES = {
+    ("bc", "pickled_code"),
+    ("fdt", "truncated"),
+    ("cql", "other_algo"),
+    ("bc", "missing_file"),
+    ("dt", "missing_folder"),
+    ("dt", "old_run"),
+    ("bc", "sizes"),
+    ("dt", "resume"),
+    ("cql", "not_a_policy"),
+}
 
 
-@pytest.mark.parametrize("script, case", BAD_CASES)
+@pytest.mark.parametrize(
+    "script, case",
+    [pytest.param(*case, marks=() if case in FAST_BAD_CASES else pytest.mark.slow) for case in BAD_CASES],
+)
 def test_evaluate_bad_input_is_one_line_and_writes_nothing(script, case, trained, robomimic_file, tmp_path):
     folder, marker = tmp_path / "run", tmp_path / "marker"
     folder.mkdir()
