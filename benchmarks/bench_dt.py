@@ -183,7 +183,7 @@ def eval_speed(data, K, args, config, device):
     torch.manual_seed(0)
     model = build(data, "ours", device, config)
     if config:
-        checkpoint = torch.load(Path(args.run_dir) / "checkpoint.pt", map_location=device, weights_only=False)
+        checkpoint = torch.load(Path(args.run_dir) / "checkpoint.pt", map_location=device, weights_only=True)
         model.load_state_dict(checkpoint["model"])
         K, target, scale = config["context_len"], config["target_return"][0], config["rtg_scale"]
         print(f"evaluation of the trained model of {args.run_dir} (after epoch {checkpoint['epoch']}), K {K}")

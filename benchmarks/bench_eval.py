@@ -45,7 +45,7 @@ def trained_actor(path, steps):
             run_dir=f"{tmp}/run",
         )
         fbc.main(args)
-        state = torch.load(f"{tmp}/run/checkpoint.pt", weights_only=False)["actor"]
+        state = torch.load(f"{tmp}/run/checkpoint.pt", weights_only=True)["actor"]
     data = common.load_dataset(path)
     space = data.make_env(check=False).action_space
     actor = fbc.Actor(

@@ -109,8 +109,8 @@ def test_top_percent_100_is_bc_on_all_the_data(d4rl_file, tmp_path):
     summary = fbc.main(tiny(fbc, d4rl_file, tmp_path / "fbc", top_percent=100.0))
     assert summary["num_trajectories"] == common.load_dataset(str(d4rl_file)).num_trajectories
     assert read_evals(tmp_path / "fbc") == read_evals(tmp_path / "bc")
-    actor_bc = torch.load(tmp_path / "bc" / "checkpoint.pt", weights_only=False)["actor"]
-    actor_fbc = torch.load(tmp_path / "fbc" / "checkpoint.pt", weights_only=False)["actor"]
+    actor_bc = torch.load(tmp_path / "bc" / "checkpoint.pt", weights_only=True)["actor"]
+    actor_fbc = torch.load(tmp_path / "fbc" / "checkpoint.pt", weights_only=True)["actor"]
     assert all(torch.equal(actor_bc[k], actor_fbc[k]) for k in actor_bc)
 
 

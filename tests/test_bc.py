@@ -64,7 +64,7 @@ def test_robomimic_end_to_end_in_lift(module, robomimic_file, tmp_path):
     assert summary["num_trajectories"] == expected
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["normalize_states"] is True  # on robomimic too: closer to the paper's FBC (README)
-    checkpoint = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    checkpoint = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     data = common.load_dataset(str(robomimic_file))  # the stats of all the data, before the filter
     np.testing.assert_allclose(checkpoint["actor"]["obs_mean"].numpy(), data.observations.mean(0), rtol=1e-5)
 
@@ -144,7 +144,7 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
     a, b, c = (numbers(read_evals(tmp_path / n)) for n in "abc")
     assert a == b
     assert a != c
-    weights = [torch.load(tmp_path / n / "checkpoint.pt", weights_only=False)["actor"] for n in "ab"]
+    weights = [torch.load(tmp_path / n / "checkpoint.pt", weights_only=True)["actor"] for n in "ab"]
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
 
 

@@ -71,7 +71,7 @@ def test_d4rl_end_to_end_in_hopper(d4rl_file, tmp_path):
     assert config["algo"] == "cql" and config["normalize_states"] is True
     assert (config["qf_lr"], config["cql_lagrange"], config["cql_target_action_gap"]) == (3e-4, False, -1.0)
     assert (config["batch_size"], config["cql_n_actions"], config["cql_min_q_weight"]) == (32, 10, 5.0)
-    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert ckpt["epoch"] == 2 and ckpt["agent"]["num_updates"] == 6
     assert ckpt["agent"]["log_alpha"] != 0.0  # the entropy temperature is tuned
     assert ckpt["agent"]["log_alpha_prime"] == 1.0  # the Lagrange multiplier is not
@@ -98,7 +98,7 @@ def test_robomimic_end_to_end_in_lift(robomimic_file, tmp_path):
     assert (config["qf_lr"], config["actor_hidden_dims"], config["normalize_states"]) == (1e-3, [300, 400], False)
     assert config["critic_hidden_dims"] == [300, 400]  # robomimic's CQL critic, as its actor
     assert (config["cql_lagrange"], config["cql_target_action_gap"]) == (True, 5.0)
-    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     assert ckpt["agent"]["log_alpha_prime"] != 1.0  # the Lagrange multiplier moved
 
 
@@ -165,7 +165,7 @@ def clustered_action_file(path, center=(0.6, -0.4, 0.2), noise=0.05):
 
 def q_gap_data_vs_random(run_dir, arrays, hidden):
     """Mean over the dataset's states of min-Q(s, data action) - min-Q(s, uniform random action)."""
-    state = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)["agent"]
+    state = torch.load(Path(run_dir) / "checkpoint.pt", weights_only=True)["agent"]
     critic = cql.TwinQ(11, 3, hidden)
     critic.load_state_dict(state["critic"])
     obs = torch.as_tensor(arrays["observations"])
@@ -210,6 +210,6 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
     a, b, c = (numbers(read_evals(tmp_path / n)) for n in "abc")
     assert a == b
     assert a != c
-    states = [torch.load(tmp_path / n / "checkpoint.pt", weights_only=False)["agent"] for n in "ab"]
+    states = [torch.load(tmp_path / n / "checkpoint.pt", weights_only=True)["agent"] for n in "ab"]
     for net in ("actor", "critic", "target_critic"):
         assert all(torch.equal(states[0][net][k], states[1][net][k]) for k in states[0][net])

@@ -80,7 +80,7 @@ def read_evals(run_dir):
 
 
 def weights(run_dir):
-    return torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False)["model"]
+    return torch.load(Path(run_dir) / "checkpoint.pt", weights_only=True)["model"]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -104,7 +104,7 @@ def tensors(value, path=""):
 
 
 def checkpoint_tensors(run_dir):
-    return tensors(torch.load(Path(run_dir) / "checkpoint.pt", weights_only=False))
+    return tensors(torch.load(Path(run_dir) / "checkpoint.pt", weights_only=True))
 
 
 def assert_same_end(run_dir, reference):
@@ -252,7 +252,7 @@ def test_a_loss_that_overflows_stops_the_run_naming_its_step_and_keeps_the_last_
         f"error: the loss became inf{NAMED[FAMILY[algo]]} at gradient step 5; the last good checkpoint is {checkpoint}"
     )
     assert len(calls) <= 6  # it stopped within the epoch of the bad step
-    ckpt = torch.load(checkpoint, weights_only=False)
+    ckpt = torch.load(checkpoint, weights_only=True)
     assert ckpt["epoch"] == 1  # epoch 1's, from before the bad step
     assert all(t.isfinite().all() for t in tensors(ckpt).values() if t.is_floating_point())
     assert [int(r["epoch"]) for r in read_evals(tmp_path / "run")] == [1]
@@ -281,7 +281,7 @@ def test_track_logs_every_evaluation_and_the_loss_to_one_wandb_run_across_a_resu
     steps_per_epoch = int(cmd[cmd.index("--steps-per-epoch") + 1])
 
     # two sessions, one wandb run: the id the checkpoint keeps
-    wandb_id = torch.load(run / "checkpoint.pt", weights_only=False)["wandb_id"]
+    wandb_id = torch.load(run / "checkpoint.pt", weights_only=True)["wandb_id"]
     files = sorted(run.glob("wandb/offline-run-*/run-*.wandb"), key=lambda p: p.parent.name)
     assert len(files) == 2 and {f.name for f in files} == {f"run-{wandb_id}.wandb"}
     first, second = (wandb_history(f) for f in files)
