@@ -980,10 +980,15 @@ def selection_bias(runs, algos, title: str, unit: str, scale: float) -> str:
     }
     drops = {a: d for a, d in drops.items() if d}
     every = [d for ds in drops.values() for d in ds]
+    mean = float(np.mean(every))
+    change = "drops by" if round(mean, 2) > 0 else "rises by" if round(mean, 2) < 0 else "stays within 0.005"
     return (
-        f'Selection bias on {title}: "best during training" drops by {np.mean(every):.2f} ({unit}) when its '
-        f"policy plays fresh episodes (best − re-evaluated, mean over the {count(len(every), 'run')} that have "
-        "both; " + ", ".join(f"{a.upper()} {np.mean(d):.2f} over {len(d)}" for a, d in drops.items()) + ")."
+        f'Selection bias on {title}: "best during training" {change}'
+        + (f" {abs(mean):.2f}" if round(mean, 2) else "")
+        + f" ({unit}) when its policy plays fresh episodes (best − re-evaluated, mean over the "
+        f"{count(len(every), 'run')} that have both; "
+        + ", ".join(f"{a.upper()} {np.mean(d):+.2f} over {len(d)}" for a, d in drops.items())
+        + ")."
     )
 
 

@@ -103,10 +103,10 @@ def test_the_aggregates_get_the_re_evaluated_best_and_the_selection_bias(reevalu
     assert (
         'Selection bias on sparsified D4RL: "best during training" drops by 0.05 (D4RL normalized score / 100) '
         "when its policy plays fresh episodes (best − re-evaluated, mean over the 9 runs that have both; "
-        "DT 0.08 over 3, FBC 0.04 over 6)."
+        "DT +0.08 over 3, FBC +0.04 over 6)."
     ) in d4rl
     robomimic = md.split("### robomimic (MG)")[1]
-    assert "drops by 0.17 (success rate)" in robomimic and "FBC 0.17 over 3" in robomimic
+    assert "drops by 0.17 (success rate)" in robomimic and "FBC +0.17 over 3" in robomimic
     assert "evaluate_policy_best_7.json: not an evaluation of policy_best.pt with episodes and mean" in md
 
 
