@@ -125,3 +125,22 @@ def test_without_re_evaluations_the_report_is_unchanged(tmp_path):
         assert "metric" in (out / "tables.csv").read_text() and "reevaluated" not in (out / "tables.csv").read_text()
     assert texts[0] == texts[1]
     assert "re-evaluated" not in texts[0] and "Selection bias" not in texts[0]
+
+
+@pytest.mark.parametrize(
+    "best, fresh, words",
+    [
+        ((60.0, 50.0), (50.0, 40.0), "drops by 0.10"),
+        ((50.0, 40.0), (60.0, 50.0), "rises by 0.10"),
+        ((50.0,), (50.2,), "stays within 0.005"),
+    ],
+)
+def test_the_selection_bias_sentence_says_which_way_best_moved(best, fresh, words, tmp_path):
+    """Best minus re-evaluated, in the aggregates' unit (score / 100): a negative mean is a rise, not a
+    "drop by -0.10"; one that rounds to 0.00 says so."""
+    runs = [
+        report.Run(tmp_path, "fbc", "hopper-medium", seed, {}, {"best_score": b}, reevaluated={"mean": f})
+        for seed, (b, f) in enumerate(zip(best, fresh))
+    ]
+    sentence = report.selection_bias(runs, ["fbc"], "sparsified D4RL", "D4RL normalized score / 100", 100.0)
+    assert f'"best during training" {words} (D4RL normalized score / 100)' in sentence
