@@ -63,7 +63,7 @@ def test_robomimic_end_to_end_in_lift(module, robomimic_file, tmp_path):
     expected = int((common.load_dataset(str(robomimic_file)).traj_returns > 0).sum()) if module is fbc else 6
     assert summary["num_trajectories"] == expected
     config = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert config["normalize_states"] is True  # on robomimic too: closer to the paper's FBC (README)
+    assert config["normalize_states"] is True  # on robomimic too: closer to the paper's FBC (docs: fidelity.md)
     checkpoint = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)
     data = common.load_dataset(str(robomimic_file))  # the stats of all the data, before the filter
     np.testing.assert_allclose(checkpoint["actor"]["obs_mean"].numpy(), data.observations.mean(0), rtol=1e-5)

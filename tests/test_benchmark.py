@@ -142,7 +142,7 @@ def test_each_budget_has_its_own_run_folders(tmp_path, profile, runs):
 def test_quick_dt_learns_and_the_cost_profile_keeps_the_cost_only_budget(tmp_path):
     quick = commands(bench("--quick", "--algos", "dt fdt", "--dry-run", cwd=tmp_path).stdout)
     assert len(quick) == 2 * 2 * 3
-    for cmd in quick:  # the quick DT budget: thousands of steps at a CPU's batch (README)
+    for cmd in quick:  # the quick DT budget: thousands of steps at a CPU's batch (docs/sweeps.md)
         steps = int(opt_value(cmd, "--epochs")) * int(opt_value(cmd, "--steps-per-epoch"))
         assert steps >= 1000 and opt_value(cmd, "--batch-size") == "64" and opt_value(cmd, "--precision") == "bf16"
     proc = bench("--profile", "cost", "--dry-run", cwd=tmp_path)

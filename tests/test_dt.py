@@ -16,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "algos"))
 import dt  # noqa: E402
 import fdt  # noqa: E402
+import test_cql  # noqa: E402
 
 import common  # noqa: E402
 
@@ -303,20 +304,7 @@ def test_evaluation_windows_and_target_return(benchmark, reward):
 # End to end
 # ---------------------------------------------------------------------------------------------
 
-SUMMARY_KEYS = {
-    "best_score",
-    "final_score",
-    "final_return_mean",
-    "params",
-    "train_seconds",
-    "eval_seconds",
-    "grad_steps_per_s",
-    "num_trajectories",
-    "num_transitions",
-    "precision",
-    "context_len",
-    "target_return",
-}
+SUMMARY_KEYS = test_cql.SUMMARY_KEYS | {"precision", "context_len", "target_return"}  # every script's, and DT's own
 
 
 def check_run(run_dir, summary):
@@ -351,7 +339,7 @@ def test_tiny_run_robomimic(module, robomimic_file, tmp_path):
     assert config["eval_workers"] == 1  # robomimic: one per usable CPU, at most one per env (eval_envs=1)
     assert summary["num_trajectories"] == (6 if module is dt else 4)  # fdt: the successful demos
     assert 0 <= summary["final_score"] <= 1
-    # states normalized on robomimic too (README), by the statistics of all the data, before FDT's filter
+    # states normalized on robomimic too (docs/algorithms/fidelity.md), by the stats of all the data, before the filter
     assert config["normalize_states"] is True
     data = common.load_dataset(str(robomimic_file))
     np.testing.assert_allclose(weights(tmp_path / "run")["obs_mean"].numpy(), data.observations.mean(0), rtol=1e-5)
