@@ -80,6 +80,16 @@ ROBOMIMIC_SETS = {
     "can-mg-dense": ("can", "PickPlaceCan"),
 }
 ROBOMIMIC_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "object")
+# the widths of the robot's observations (a Panda's); `object`'s is the task's
+ROBOMIMIC_OBS_WIDTHS = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+# what is read of a robomimic file's env_args (robosuite.make's arguments), and its type; None: may be left out
+ROBOMIMIC_ENV_ARGS = {
+    "env_name": str,
+    "env_kwargs": dict,
+    "env_kwargs/robots": (str, list),
+    "env_kwargs/controller_configs": dict,
+    "env_kwargs/reward_scale": (int, float, type(None)),
+}
 ROBOMIMIC_HORIZON = 400
 ROBOSUITE_CONTROL_FREQ = 20  # robosuite's default actions per second
 
@@ -348,8 +358,9 @@ class OfflineDataset:
         return self.select(keep)
 
     def make_env(self, check: bool = True) -> gym.Env:
-        """One evaluation env; with `check`, fail clearly if its observations do not match the data."""
-        return make_eval_env(self.benchmark, self.env_id, self.env_args, self.observations if check else None)
+        """One evaluation env; with `check`, fail clearly if its observations or actions do not match the data."""
+        observations, act_dim = (self.observations, self.act_dim) if check else (None, None)
+        return make_eval_env(self.benchmark, self.env_id, self.env_args, observations, act_dim=act_dim)
 
     def make_envs(self, num_envs: int, workers: int | None = None, capture_video: bool = False) -> "BatchedEnvs":
         """`num_envs` evaluation envs that step together (the first one checked against the data), in
@@ -357,7 +368,9 @@ class OfflineDataset:
         `capture_video` the first env renders and keeps its episodes' frames (`BatchedEnvs.save_video`)."""
         workers = min(num_envs, default_eval_workers(self.benchmark) if workers is None else workers)
         rows = self.observations[:: max(1, len(self.observations) // 500)]  # what the check reads, not the whole data
-        make_env = functools.partial(_make_batch_env, self.benchmark, self.env_id, self.env_args, rows, capture_video)
+        make_env = functools.partial(
+            _make_batch_env, self.benchmark, self.env_id, self.env_args, rows, self.act_dim, capture_video
+        )
         if workers <= 0:
             return BatchedEnvs([make_env(i) for i in range(num_envs)])
         return BatchedEnvs.in_workers(make_env, num_envs, workers, self.env_id)
@@ -384,7 +397,8 @@ class OfflineDataset:
 
 
 def detect_layout(path: Path) -> str:
-    """ "d4rl" or "robomimic" after checking the file opens, has the keys and consistent lengths."""
+    """ "d4rl" or "robomimic" after checking the file opens and has the layout's parts (D4RL's arrays; robomimic's
+    env_args and at least one demo). What each array holds is checked where it is loaded (`checked_array`)."""
     try:
         f = h5py.File(path, "r")
     except OSError as err:
@@ -392,39 +406,50 @@ def detect_layout(path: Path) -> str:
             f"{path} is not a readable HDF5 file ({err}); if it is a truncated download, delete it and run again"
         ) from None
     with f:
-        if "data" in f:
-            _check_robomimic(f, path)
+        if isinstance(f.get("data"), h5py.Group):
+            if "env_args" not in f["data"].attrs:
+                raise DatasetError(f"{path}: data/ lacks the env_args attribute")
+            if not len(f["data"]):
+                raise DatasetError(f"{path}: data/ holds no demos")
             return "robomimic"
-        missing = [k for k in D4RL_KEYS if k not in f]
+        missing = [k for k in D4RL_KEYS if not isinstance(f.get(k), h5py.Dataset)]
         if len(missing) < len(D4RL_KEYS):
             if missing:
                 raise DatasetError(f"{path} lacks the D4RL keys {missing}")
-            lengths = {k: len(f[k]) for k in D4RL_KEYS}
-            if len(set(lengths.values())) != 1:
-                raise DatasetError(f"{path} has arrays of different lengths: {lengths}")
-            if not lengths["observations"]:
-                raise DatasetError(f"{path} holds no transitions")
             return "d4rl"
     raise DatasetError(
         f"{path} has neither the D4RL layout ({', '.join(D4RL_KEYS)}) nor the robomimic one (data/demo_N)"
     )
 
 
-def _check_robomimic(f: h5py.File, path: Path) -> None:
-    if "env_args" not in f["data"].attrs:
-        raise DatasetError(f"{path}: data/ lacks the env_args attribute")
-    demos = list(f["data"].keys())
-    if not demos:
-        raise DatasetError(f"{path}: data/ holds no demos")
-    for demo in demos:
-        group = f["data"][demo]
-        keys = ["actions", "rewards", "dones"] + [f"{o}/{k}" for o in ("obs", "next_obs") for k in ROBOMIMIC_OBS_KEYS]
-        missing = [k for k in keys if k not in group]
-        if missing:
-            raise DatasetError(f"{path}: data/{demo} lacks {missing}")
-        lengths = {k: len(group[k]) for k in keys}
-        if len(set(lengths.values())) != 1:
-            raise DatasetError(f"{path}: data/{demo} has arrays of different lengths: {lengths}")
+def checked_array(
+    where: str, array, rank: int, width: int | None = None, dtype: type = np.float32, row0: int | None = None
+) -> np.ndarray:
+    """An array read from a data file as `dtype`, once it has passed the checks every loader makes: `rank`
+    dimensions (and `width` columns, if given), numbers (integers are converted; with `dtype=bool`, flags 0 or 1,
+    stored as bool or numbers), no NaN or inf. Otherwise a one-line DatasetError says what `where` (the file and
+    the array) holds and what was expected; `row0`: the array's first row in the data (a demo's, an episode's)."""
+    array = np.asarray(array)
+
+    def at(row: int) -> str:
+        return f"row {row}" if row0 is None else f"its row {row}, row {row0 + row} of the data"
+
+    if array.ndim != rank or (width is not None and array.shape[1] != width):
+        expected = "(rows,)" if rank == 1 else f"(rows, {'width' if width is None else width})"
+        raise DatasetError(f"{where} has shape {array.shape}, expected {expected}")
+    if array.dtype.kind not in "biuf":
+        found = {"S": "bytes", "U": "text", "O": "Python objects", "c": "complex numbers"}.get(array.dtype.kind, "")
+        raise DatasetError(f"{where} holds {found} ({array.dtype}), expected numbers (float, integer or bool)")
+    if dtype is bool:
+        bad = np.flatnonzero((array != 0) & (array != 1)) if array.dtype != bool else ()
+        if len(bad):
+            raise DatasetError(f"{where} holds {array[bad[0]]} at {at(bad[0])}, expected flags (0 or 1)")
+        return array.astype(bool, copy=False)
+    array = array.astype(dtype, copy=False)
+    if not np.isfinite(array).all():  # after the conversion: a float64 beyond float32's range is inf here
+        bad = int(np.argwhere(~np.isfinite(array))[0][0])
+        raise DatasetError(f"{where} holds NaN or inf (first at {at(bad)}), expected finite numbers")
+    return array
 
 
 def _demo_index(name: str) -> int:
@@ -479,34 +504,37 @@ def _d4rl_env_id(path: Path, env: str | None, f: h5py.File) -> str:
     raise DatasetError(f"cannot tell the env of {path}: pass --env ({families}, or a gymnasium id like Hopper-v5)")
 
 
-def _check_finite(path: Path, **arrays: np.ndarray) -> None:
-    for key, array in arrays.items():
-        if not np.isfinite(array).all():
-            bad = int(np.argwhere(~np.isfinite(array))[0][0])
-            raise DatasetError(f"{path}: {key} holds NaN or inf (first at row {bad}); the file is unusable")
-
-
 def load_d4rl(path: Path, name: str, env: str | None = None, reward: str = "sparse") -> OfflineDataset:
     """Parse a D4RL-layout file: trajectories end at `terminals` OR `timeouts`; rewards sparsified
-    (or, dense, as in the file)."""
+    (or, dense, as in the file). Every array is a `checked_array`, all of one length, observations and
+    next_observations of one width; the action width is checked against the env's when it is made."""
     with h5py.File(path, "r") as f:
         env_id = _d4rl_env_id(path, env, f)
-        arrays = {k: f[k][()] for k in D4RL_KEYS}
-    obs = arrays["observations"].astype(np.float32, copy=False)
-    actions = arrays["actions"].astype(np.float32, copy=False)
-    next_obs = arrays["next_observations"].astype(np.float32, copy=False)
-    _check_finite(path, observations=obs, actions=actions, next_observations=next_obs, rewards=arrays["rewards"])
-    terminals = arrays["terminals"].astype(bool)
-    starts, lengths = trajectory_bounds(terminals | arrays["timeouts"].astype(bool))
+        raw = {k: f[k][()] for k in D4RL_KEYS}
+    obs = checked_array(f"{path}: observations", raw["observations"], 2)
+    arrays = {
+        "observations": obs,
+        "next_observations": checked_array(f"{path}: next_observations", raw["next_observations"], 2, obs.shape[1]),
+        "actions": checked_array(f"{path}: actions", raw["actions"], 2),
+        "rewards": checked_array(f"{path}: rewards", raw["rewards"], 1, dtype=np.float64),
+        **{k: checked_array(f"{path}: {k}", raw[k], 1, dtype=bool) for k in ("terminals", "timeouts")},
+    }
+    lengths = {k: len(a) for k, a in arrays.items()}
+    if len(set(lengths.values())) != 1:
+        raise DatasetError(f"{path} has arrays of different lengths: {lengths}")
+    if not lengths["observations"]:
+        raise DatasetError(f"{path} holds no transitions")
+    terminals = arrays["terminals"]
+    starts, lengths = trajectory_bounds(terminals | arrays["timeouts"])
     sparse = sparsify(arrays["rewards"], starts, lengths)
     return OfflineDataset(
         name=name,
         benchmark="d4rl",
         env_id=env_id,
         observations=obs,
-        actions=actions,
-        next_observations=next_obs,
-        rewards=sparse if reward == "sparse" else arrays["rewards"].astype(np.float64),
+        actions=arrays["actions"],
+        next_observations=arrays["next_observations"],
+        rewards=sparse if reward == "sparse" else arrays["rewards"],
         terminals=terminals,
         traj_starts=starts,
         traj_lengths=lengths,
@@ -522,26 +550,45 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
     if any of its rewards reaches robosuite's success reward, the env's `reward_scale` (1 in robomimic's
     files). The reward may drop back to 0 after success; the dense files' shaped rewards stay below
     the success reward until the task is done, so "any reward > 0" would call every dense demo a success.
+
+    Checked: env_args (`robomimic_env_args`), and in each demo every array a `checked_array`, all of one
+    length (at least 1), each observation key of one width in every demo (ROBOMIMIC_OBS_WIDTHS; `object`:
+    the first demo's), the actions too; the widths are checked against the env's when it is made.
     """
+    keys = [f"{o}/{k}" for o in ("obs", "next_obs") for k in ROBOMIMIC_OBS_KEYS] + ["actions", "rewards", "dones"]
+    ranks = {"rewards": (1, np.float64), "dones": (1, bool)}  # (rank, dtype); the others (2, float32)
     with h5py.File(path, "r") as f:
-        env_args = json.loads(f["data"].attrs["env_args"])
+        env_args = robomimic_env_args(path, f["data"].attrs["env_args"])
         demos = sorted(f["data"].keys(), key=_demo_index)
         parts = {k: [] for k in ("obs", "next_obs", "actions", "rewards", "dones")}
+        widths, row = dict(ROBOMIMIC_OBS_WIDTHS), 0  # obs key or "actions" -> its width (the first demo's)
         for demo in demos:
-            group = f["data"][demo]
-            for k in ("obs", "next_obs"):
-                parts[k].append(
-                    np.concatenate([group[k][o][()].astype(np.float32) for o in ROBOMIMIC_OBS_KEYS], axis=1)
-                )
+            group, where = f["data"][demo], f"{path}: data/{demo}"
+            is_group = isinstance(group, h5py.Group)
+            missing = [k for k in keys if not is_group or not isinstance(group.get(k), h5py.Dataset)]
+            if missing:
+                raise DatasetError(f"{where} lacks {missing}")
+            arrays = {}
+            for k in keys:
+                rank, dtype = ranks.get(k, (2, np.float32))
+                of = k.split("/")[-1]  # whose width: obs/<key> and next_obs/<key> share one
+                arrays[k] = checked_array(f"{where}/{k}", group[k][()], rank, widths.get(of), dtype, row)
+                if rank == 2:
+                    widths.setdefault(of, arrays[k].shape[1])
+            steps = {k: len(a) for k, a in arrays.items()}
+            if len(set(steps.values())) != 1:
+                raise DatasetError(f"{where} has arrays of different lengths: {steps}")
+            if not steps["actions"]:
+                raise DatasetError(f"{where} holds no steps")
+            row += steps["actions"]
+            for o in ("obs", "next_obs"):
+                parts[o].append(np.concatenate([arrays[f"{o}/{k}"] for k in ROBOMIMIC_OBS_KEYS], axis=1))
             for k in ("actions", "rewards", "dones"):
-                parts[k].append(group[k][()])
+                parts[k].append(arrays[k])
     lengths = np.array([len(a) for a in parts["actions"]], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     obs, next_obs = np.concatenate(parts["obs"]), np.concatenate(parts["next_obs"])
-    actions = np.concatenate(parts["actions"]).astype(np.float32)
-    _check_finite(
-        path, observations=obs, actions=actions, next_observations=next_obs, rewards=np.concatenate(parts["rewards"])
-    )
+    actions = np.concatenate(parts["actions"])
     success_reward = float(env_args.get("env_kwargs", {}).get("reward_scale") or 1.0)
     successes = np.array([(r >= success_reward * (1 - 1e-4)).any() for r in parts["rewards"]])
     if reward == "dense" and all(np.isin(r, (0.0, success_reward)).all() for r in parts["rewards"]):
@@ -554,7 +601,7 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
     rewards = (
         sparse_success_rewards(successes, starts, lengths, len(obs))
         if reward == "sparse"
-        else np.concatenate(parts["rewards"]).astype(np.float64)
+        else np.concatenate(parts["rewards"])
     )
     return OfflineDataset(
         name=name,
@@ -564,13 +611,33 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
         actions=actions,
         next_observations=next_obs,
         rewards=rewards,
-        terminals=np.concatenate(parts["dones"]).astype(bool),
+        terminals=np.concatenate(parts["dones"]),
         traj_starts=starts,
         traj_lengths=lengths,
         traj_returns=successes.astype(np.float64),
         env_args=env_args,
         reward=reward,
     )
+
+
+def robomimic_env_args(path: Path, raw) -> dict:
+    """A robomimic file's env_args attribute, robosuite.make's arguments: a JSON object holding ROBOMIMIC_ENV_ARGS
+    (whether robosuite has its task and robots is checked where the env is made, `RobosuiteEnv`)."""
+    where = f"{path}: data/ attribute env_args"
+    try:
+        env_args = json.loads(raw)
+    except (TypeError, ValueError) as err:  # not text (a number, an array), or text that is not JSON
+        raise DatasetError(f"{where} is not JSON ({err}), expected robosuite.make's arguments") from None
+    for key, kind in ROBOMIMIC_ENV_ARGS.items():
+        value = env_args
+        for part in key.split("/"):
+            value = value.get(part) if isinstance(value, dict) else None
+        if not isinstance(value, kind):
+            found = "no " + key if value is None else f"{key} of type {type(value).__name__}"
+            raise DatasetError(
+                f"{where} has {found}, expected robosuite.make's arguments ({', '.join(ROBOMIMIC_ENV_ARGS)})"
+            )
+    return env_args
 
 
 def load_dataset(
@@ -632,21 +699,33 @@ def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
         if hub_logging is not None:
             hub_logging.set_verbosity(hub_level)
     parts = {k: [] for k in ("obs", "next_obs", "actions", "rewards", "terminals")}
+    widths, row = {}, 0  # "observations" / "actions" -> the width of the first episode's
     for episode in ds.iterate_episodes():
-        obs = np.asarray(episode.observations, dtype=np.float32)
-        if obs.ndim != 2:
+        where = f"{dataset_id}: episode {episode.id}"
+        if not isinstance(episode.observations, np.ndarray) or episode.observations.ndim != 2:
             raise DatasetError(
                 f"{dataset_id}: observations are not flat vectors (a dict or image space); not supported"
             )
+        obs = checked_array(f"{where} observations", episode.observations, 2, widths.get("observations"), row0=row)
+        actions = checked_array(f"{where} actions", episode.actions, 2, widths.get("actions"), row0=row)
+        rewards = checked_array(f"{where} rewards", episode.rewards, 1, dtype=np.float64, row0=row)
+        terminals = checked_array(f"{where} terminations", episode.terminations, 1, dtype=bool, row0=row)
+        widths.update(observations=obs.shape[1], actions=actions.shape[1])
+        steps = len(actions)
+        if not steps or (len(obs), len(rewards), len(terminals)) != (steps + 1, steps, steps):
+            raise DatasetError(
+                f"{where} has {len(obs)} observations, {steps} actions, {len(rewards)} rewards and {len(terminals)} "
+                "terminations, expected T + 1 observations and T >= 1 of each of the others"
+            )
+        row += steps
         parts["obs"].append(obs[:-1])
         parts["next_obs"].append(obs[1:])
-        parts["actions"].append(np.asarray(episode.actions, dtype=np.float32))
-        parts["rewards"].append(np.asarray(episode.rewards, dtype=np.float64))
-        parts["terminals"].append(np.asarray(episode.terminations, dtype=bool))
+        parts["actions"].append(actions)
+        parts["rewards"].append(rewards)
+        parts["terminals"].append(terminals)
     lengths = np.array([len(a) for a in parts["actions"]], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     arrays = {k: np.concatenate(v) for k, v in parts.items()}
-    _check_finite(Path(dataset_id), observations=arrays["obs"], actions=arrays["actions"], rewards=arrays["rewards"])
     sparse = sparsify(arrays["rewards"], starts, lengths)
     eval_env = ds.recover_environment(eval_env=True)  # what the scripts evaluate in; its id names the task
     env_id = eval_env.spec.id
@@ -679,31 +758,53 @@ def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
 
 
 def make_eval_env(
-    benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray | None = None, render: bool = False
+    benchmark: str,
+    env_id: str,
+    env_args: dict | None,
+    observations: np.ndarray | None = None,
+    render: bool = False,
+    act_dim: int | None = None,
 ) -> gym.Env:
-    """One evaluation env of a dataset; given (some of) the data's observations, it is checked against
-    them; with `render`, `env.render()` returns a VIDEO_SIZE x VIDEO_SIZE RGB frame."""
+    """One evaluation env of a dataset; given (some of) the data's observations and its action width, it is
+    checked against them; with `render`, `env.render()` returns a VIDEO_SIZE x VIDEO_SIZE RGB frame."""
     obs_dim = None if observations is None else observations.shape[1]
     if benchmark == "d4rl":
-        return make_d4rl_env(env_id, obs_dim, render)
-    if benchmark == "minari":
-        return make_minari_env(env_args, obs_dim, render)
-    return make_robomimic_env(env_args, observations, render)
+        env = make_d4rl_env(env_id, obs_dim, render)
+    elif benchmark == "minari":
+        env = make_minari_env(env_args, obs_dim, render)
+    else:
+        env = make_robomimic_env(env_args, observations, render)
+    if act_dim is not None and env.action_space.shape != (act_dim,):
+        env.close()
+        advice = "pass the right --env" if benchmark == "d4rl" else "the data is not this env's"
+        raise DatasetError(
+            f"{env_id} takes actions of shape {env.action_space.shape}, the data's are ({act_dim},): {advice}"
+        )
+    return env
 
 
 def _make_batch_env(
-    benchmark: str, env_id: str, env_args: dict | None, observations: np.ndarray, capture_video: bool, index: int
+    benchmark: str,
+    env_id: str,
+    env_args: dict | None,
+    observations: np.ndarray,
+    act_dim: int,
+    capture_video: bool,
+    index: int,
 ) -> gym.Env:
-    """Env `index` of an evaluation batch: the first is checked against `observations`, and records
+    """Env `index` of an evaluation batch: the first is checked against `observations` and `act_dim`, and records
     its episodes if `capture_video` (after one test frame, so a missing renderer fails before training)."""
     if index > 0 or not capture_video:
-        return make_eval_env(benchmark, env_id, env_args, observations if index == 0 else None)
+        checked = index == 0
+        return make_eval_env(
+            benchmark, env_id, env_args, observations if checked else None, act_dim=act_dim if checked else None
+        )
     use_render_device(benchmark)
     failure, unraisable_hook = None, sys.unraisablehook
     sys.unraisablehook = lambda unraisable: None  # a half-made GL viewer's __del__ would print a traceback
     try:
         try:
-            env = make_eval_env(benchmark, env_id, env_args, observations, render=True)
+            env = make_eval_env(benchmark, env_id, env_args, observations, render=True, act_dim=act_dim)
             env.reset(seed=0)
             env.render()
         except DatasetError:
@@ -832,8 +933,20 @@ class RobosuiteEnv(gym.Env):
             )
         except ImportError:
             raise DatasetError("robomimic datasets need robosuite: pip install robosuite==1.5.2") from None
+        from robosuite.environments.base import REGISTERED_ENVS
+        from robosuite.robots import ROBOT_CLASS_MAPPING
+
         kwargs = dict(env_args["env_kwargs"])
         robots = kwargs["robots"] if isinstance(kwargs["robots"], list) else [kwargs["robots"]]
+        for kind, names, known in (
+            ("task", [env_args["env_name"]], REGISTERED_ENVS),
+            ("robot", robots, ROBOT_CLASS_MAPPING),
+        ):
+            if unknown := [n for n in names if not isinstance(n, str) or n not in known]:
+                raise DatasetError(
+                    f"the file's env_args name the {kind} {unknown[0]!r}, which robosuite {robosuite.__version__} "
+                    f"does not have (it has {', '.join(sorted(known))})"
+                )
         # robomimic files made with robosuite <= 1.4 carry a per-arm controller config
         kwargs["controller_configs"] = refactor_composite_controller_config(
             kwargs["controller_configs"], robots[0], ["right"]
