@@ -49,7 +49,9 @@
 #                                profile (and ALGOS, DATASETS, SEEDS, RUNS) on 100 fresh episodes (the
 #                                script's --evaluate: evaluate_policy_best_<seed>.json in its folder), then
 #                                report; a run re-evaluated on 100 episodes already is skipped, one without
-#                                policy_best.pt (from before policy files) is listed and skipped (local only)
+#                                policy_best.pt (from before policy files) is listed and skipped (local only);
+#                                one line counts the runs found, re-evaluated and skipped, and why; finding
+#                                no finished run is an error that names the folders looked for
 #             --dry-run          print the commands that would run, run nothing
 #             --no-report        do not run report.py at the end
 #   Everything after `--` is passed to every script, after the profile's flags (so it overrides its
@@ -62,7 +64,9 @@
 # stdout/stderr to log.txt there (appended, one header per session). A run whose summary.json exists
 # is skipped; one with a checkpoint.pt but no summary.json (interrupted) is continued with --resume.
 # A failed run does not stop the others; failures are listed at the end with their logs, and the
-# exit status is 1 if any run failed.
+# exit status is 1 if any run failed. $RUNS/seeds.txt keeps the seeds swept into $RUNS (this sweep's and
+# earlier ones'): report.py's --expected-seeds defaults to their count, so `python report.py --runs $RUNS`
+# gives the sweep's own report.
 #
 # SLURM (--launcher slurm): one `sbatch --array` job over the runs still to do, one task per run, each
 # running the command the local launcher would (same run folder, log.txt, --resume when interrupted),
@@ -315,7 +319,7 @@ run_in_dir() {  # dir command: run it with its output appended to dir/log.txt, a
 # The run list: the command of each run still to do (run_in_dir adds --resume when it starts), or with
 # --reevaluate-best the evaluation of each finished run's policy_best.pt still to do
 declare -a RUN_DIRS=() RUN_CMDS=() NO_POLICY=()
-skipped=0
+skipped=0 looked=0 unfinished=0 reevaluated=0  # the last three: --reevaluate-best's count line
 for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has every method on its first seeds
     for d in "${DATASET_LIST[@]}"; do
         name="$(dataset_name "$d")"
@@ -357,13 +361,16 @@ for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has
             done <<< "$(settings "$SWEEP" "$name")"
         done
     done
+                    looked=$((looked + 1)) && [ "$looked" = 1 ] && first_dir="$run_dir"
 done
 
+                        unfinished=$((unfinished + 1))
 squote() { printf "'%s'" "${1//\'/\'\\\'\'}"; }  # one word, quoted for bash
 
 slurm_script() {  # the sweep's batch script: task k runs RUN_CMDS[k] in RUN_DIRS[k]; `report` as $1 is the report job
     cat << EOF
 #!/usr/bin/env bash
+                        reevaluated=$((reevaluated + 1))
 # A sweep of benchmark.sh, $(date '+%F %T'): ${#RUN_DIRS[@]} runs. benchmark.sh --launcher slurm submits it as
 #   sbatch --array=0-$(( ${#RUN_DIRS[@]} - 1 ))[%JOBS] <this file>                  task k: run k below
 #   sbatch --dependency=afterany:<array job> <this file> report  the tables, and the runs that did not finish
@@ -391,11 +398,31 @@ if [ "\${1:-}" = report ]; then
     for dir in "\${RUN_DIRS[@]}"; do
         [ -f "\$dir/summary.json" ] && continue
         [ "\$unfinished" = 0 ] && echo "Runs that did not finish (the end of each log):"
+reevaluate_line() {  # what --reevaluate-best found, did ($1) and skipped, and why, in one line
+    echo "re-evaluate best: $looked runs looked for in $RUNS, $((looked - unfinished)) of them finished; $1;" \
+        "$skipped skipped ($unfinished not finished, $reevaluated re-evaluated on 100 episodes already," \
+        "${#NO_POLICY[@]} without policy_best.pt)"
+}
+if [ "$REEVALUATE_BEST" = 1 ] && [ "$looked" = "$unfinished" ]; then
+    where="$RUNS"; [ -d "$RUNS" ] || where+=" (no such folder)"
+    die "--reevaluate-best found no finished run in $where: none of the $looked run folders it looked for" \
+        "($first_dir, ... from ALGOS=\"${ALGO_LIST[*]}\", DATASETS=\"${DATASET_LIST[*]}\", SEEDS=\"${SEED_LIST[*]}\")" \
+        "holds a summary.json; give the sweep's own RUNS, ALGOS and DATASETS (a file's runs are named by its stem)"
+fi
         echo "  \$dir/log.txt"; tail -n 3 "\$dir/log.txt" 2> /dev/null | sed 's/^/      /'
         unfinished=\$((unfinished + 1))
     done
+record_seeds() {  # $RUNS/seeds.txt: the seeds swept into $RUNS, this sweep's and earlier ones'; report.py's
+                  # --expected-seeds defaults to their count, so its report equals the sweep's own
+    local seeds
+    mkdir -p "$RUNS"
+    seeds="$(cat "$RUNS/seeds.txt" 2> /dev/null) ${SEED_LIST[*]}"
+    printf '%s\n' $seeds | grep -xE '[0-9]+' | sort -n -u | paste -s -d ' ' > "$RUNS/seeds.txt.tmp" \
+        && mv "$RUNS/seeds.txt.tmp" "$RUNS/seeds.txt"
+}
+
     echo "sweep: \$(( \${#RUN_DIRS[@]} - unfinished )) of \${#RUN_DIRS[@]} runs finished"
-    $(squote "$PYTHON") $(squote "$HERE/report.py") --runs $(squote "$RUNS") --out $(squote "$RESULTS") --expected-seeds ${#SEED_LIST[@]} \\
+    $(squote "$PYTHON") $(squote "$HERE/report.py") --runs $(squote "$RUNS") --out $(squote "$RESULTS") \\
         && echo "report: done"
     exit
 fi
@@ -486,12 +513,14 @@ if [ "$DRY_RUN" = 1 ]; then
         where=""
         if [ ${#GPU_LIST[@]} -gt 0 ]; then
             gpu="${GPU_LIST[$(( (i % JOBS) % ${#GPU_LIST[@]} ))]}"
+    record_seeds
             where="CUDA_VISIBLE_DEVICES=$gpu "
             [[ "$gpu" =~ ^[0-9]+$ ]] && where+="MUJOCO_EGL_DEVICE_ID=$gpu "
         fi
         [ -f "${RUN_DIRS[$i]}/checkpoint.pt" ] && [ "$REEVALUATE_BEST" = 0 ] && echo "$where${RUN_CMDS[$i]} --resume" || echo "$where${RUN_CMDS[$i]}"
     done
-    echo "# $total to run, $skipped $what (profile $PROFILE, JOBS=$JOBS)"
+    [ "$REEVALUATE_BEST" = 1 ] && echo "# $(reevaluate_line "$total to re-evaluate")" \
+        || echo "# $total to run, $skipped $what (profile $PROFILE, JOBS=$JOBS)"
     exit 0
 fi
 
@@ -528,6 +557,8 @@ run_one() {  # index slot: run RUN_CMDS[index] on the slot's cores and GPU; its 
     run_in_dir "${RUN_DIRS[$i]}" "${RUN_CMDS[$i]}"
     rc=$?
     echo "$rc" > "$STATUS_DIR/$i"
+[ "$REEVALUATE_BEST" = 1 ] || record_seeds
+
     echo "[$(date '+%T')] done ($rc) ${RUN_DIRS[$i]}"
     return "$rc"
 }
@@ -558,11 +589,14 @@ for i in "${!RUN_CMDS[@]}"; do
     fi
 done
 rm -rf "$STATUS_DIR"
-[ "$REEVALUATE_BEST" = 1 ] && what="skipped" || what="skipped as finished"
-echo "sweep: $((total - failed)) of $total runs finished in ${elapsed}s ($skipped $what)"
+if [ "$REEVALUATE_BEST" = 1 ]; then
+    reevaluate_line "$((total - failed)) re-evaluated in ${elapsed}s ($failed failed)"
+else
+    echo "sweep: $((total - failed)) of $total runs finished in ${elapsed}s ($skipped skipped as finished)"
+fi
 
 if [ "$REPORT" = 1 ]; then
-    "$PYTHON" "$HERE/report.py" --runs "$RUNS" --out "$RESULTS" --expected-seeds "${#SEED_LIST[@]}" \
+    "$PYTHON" "$HERE/report.py" --runs "$RUNS" --out "$RESULTS" \
         || { echo "benchmark.sh: report.py failed" >&2; failed=$((failed + 1)); }
 fi
 [ "$failed" = 0 ]

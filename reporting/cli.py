@@ -4,7 +4,7 @@ order and writes report.md, tables.csv and cost.csv."""
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Optional
 
@@ -23,8 +23,8 @@ class Args:
     """root folder of the run folders (searched recursively)"""
     out: str = "results"
     """folder the report is written to"""
-    expected_seeds: int = 5
-    """seeds a complete cell has; a cell with another count says (n=k)"""
+    expected_seeds: Optional[int] = None
+    """seeds a complete cell has, else (n=k) (default: the count in <runs>/seeds.txt, as swept, else 5)"""
     algos: Optional[tuple[str, ...]] = None
     """table columns (default: every algorithm with a run, in the paper's order)"""
     curves: bool = True
@@ -46,6 +46,8 @@ COST_FIELDS = ["algo", "runs", "params_min", "params_max", "grad_steps_per_run",
 def main(args: Args) -> str:
     """Read the runs under --runs, write report.md, tables.csv, cost.csv and the PNGs to --out; returns report.md."""
     root, out = Path(args.runs), Path(args.out)
+    if args.expected_seeds is None:
+        args = replace(args, expected_seeds=swept_seeds(root))
     runs, warnings = load_runs(root) if root.exists() else ([], [f"no folder {root}"])
     ablation_runs = [r for r in runs if r.setting]  # the paper's tables hold the paper's setting only
     runs = [r for r in runs if not r.setting]
@@ -93,6 +95,19 @@ def main(args: Args) -> str:
     text = "\n".join(md)
     (out / "report.md").write_text(text)
     return text
+
+
+def swept_seeds(root: Path) -> int:
+    """How many seeds a complete cell has: the number in <runs>/seeds.txt, where benchmark.sh keeps the seeds it
+    swept into the folder (so this report is the sweep's own), else the paper's 5."""
+    file = root / "seeds.txt"
+    if not file.is_file():
+        return 5
+    seeds = file.read_text().split()
+    if not seeds or not all(s.isdigit() for s in seeds):
+        text = file.read_text()[:40]
+        raise SystemExit(f"error: {file} holds {text!r}, not seeds: delete it or pass --expected-seeds")
+    return len(set(seeds))
 
 
 def legend(runs, ablation_runs, expected_seeds: int, reevaluated: bool) -> str:
