@@ -2,7 +2,7 @@
 # Run algorithms x datasets x seeds, then write the paper's tables and learning curves (report.py).
 #
 #   bash benchmark.sh                                  # the paper sweep: 5 algos x 11 datasets x 5 seeds
-#   bash benchmark.sh --quick                          # CPU profile: BC vs FBC, small budgets (docs/sweeps.md)
+#   bash benchmark.sh --quick                          # BC vs FBC, small budgets, CPU or GPUs (docs/sweeps.md)
 #   ALGOS="bc fbc" SEEDS="0 1" bash benchmark.sh -- --device cuda --track
 #   DATASETS="/data/hopper_medium_replay.hdf5 lift-mg" bash benchmark.sh --dry-run
 #   bash benchmark.sh --launcher slurm --dry-run       # print the SLURM batch script, submit nothing
@@ -76,7 +76,8 @@
 # A task near its time limit gets USR1: the script stops (exit 75), keeping the checkpoint it writes
 # every epoch, and the task puts itself back in the queue (scontrol requeue; SLURM holds a requeued
 # job ~2 minutes before it may start again); a preempted task (SIGTERM) is requeued by SLURM. Either
-# way the next start continues with --resume and ends with the numbers of an uninterrupted run. A run
+# way the next start continues with --resume, and ends with the numbers of an uninterrupted run on the CPU, or
+# on CUDA with `-- --deterministic` (without it: close, not equal; docs/sweeps.md#gpus). A run
 # that fails for another reason fails once and is listed by the report job. Submitting the same sweep
 # again submits only the runs that are neither finished nor queued/running.
 set -u
@@ -90,8 +91,9 @@ halfcheetah-medium-expert hopper-medium-expert walker2d-medium-expert lift-mg ca
 D4RL_DATASETS="$(echo "$PAPER_DATASETS" | tr ' ' '\n' | grep -v -- '-mg$' | tr '\n' ' ')"
 REGISTERED=" $(echo $PAPER_DATASETS) lift-mg-dense can-mg-dense "
 
-# Quick profile (CPU): BC vs FBC on two sparsified Hopper sets, 3 seeds, 10k gradient steps each
-# (1/10 of the paper's), evaluated every 2k steps on 10 episodes (20 at the end): 12 runs, 2 at once.
+# Quick profile: BC vs FBC on two sparsified Hopper sets, 3 seeds, 10k gradient steps each (1/10 of the
+# paper's), evaluated every 2k steps on 10 episodes (20 at the end): 12 runs, 2 at once on a CPU machine;
+# where GPUs are visible, on cuda, GPUs x RUNS_PER_GPU at once (JOBS' default).
 # Left out by default: robomimic (robosuite episodes are slow to simulate) and DT/FDT/CQL (their steps
 # at the paper's batch sizes are GPU work). Name them in ALGOS/DATASETS to add them; they get the flags
 # below: DT/FDT 3000 steps at batch 64, which learn (docs/algorithms/dt.md#results), CQL 50 steps at
@@ -519,8 +521,9 @@ if [ "$DRY_RUN" = 1 ]; then
         fi
         [ -f "${RUN_DIRS[$i]}/checkpoint.pt" ] && [ "$REEVALUATE_BEST" = 0 ] && echo "$where${RUN_CMDS[$i]} --resume" || echo "$where${RUN_CMDS[$i]}"
     done
-    [ "$REEVALUATE_BEST" = 1 ] && echo "# $(reevaluate_line "$total to re-evaluate")" \
-        || echo "# $total to run, $skipped $what (profile $PROFILE, JOBS=$JOBS)"
+    then="then report.py --runs $RUNS --out $RESULTS"; [ "$REPORT" = 1 ] || then="no report (--no-report)"
+    [ "$REEVALUATE_BEST" = 1 ] && echo "# $(reevaluate_line "$total to re-evaluate"); $then" \
+        || echo "# $total to run, $skipped $what; $then (profile $PROFILE, JOBS=$JOBS)"
     exit 0
 fi
 
