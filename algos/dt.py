@@ -5,8 +5,10 @@ Chen et al. 2021, configured as in Omori, Dong & Ross, "Should We Ever Prefer De
 for Offline RL?" (Table 3). `fdt.py` is this file plus FBC's filter (`diff algos/dt.py algos/fdt.py`).
 """
 
+import contextlib
 import csv
 import json
+import math
 import os
 import pickle
 import platform
@@ -23,6 +25,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from torch.nn.attention import SDPBackend, sdpa_kernel
 from tqdm import tqdm
 
 import common
@@ -327,167 +330,175 @@ def evaluate(model, envs, data, num_episodes, seed, target_return, rtg_scale, co
     return np.concatenate(returns), np.concatenate(scores)
 
 
-def save_atomic(path: Path, write) -> None:
-    """Write through a temporary file and rename, so a kill never leaves half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:  # a stop signal in the middle of write() leaves no .tmp behind
-        tmp.unlink(missing_ok=True)
+def evaluation_targets(args: Args, data) -> tuple[list, float]:
+    """The target returns evaluations condition on (unscaled) and the returns-to-go scale: the paper's D4RL
+    targets, 1 (a success) on sparse robomimic, the best demo's return on dense robomimic; --target-return
+    and --rtg-scale replace them."""
+    d4rl = data.benchmark != "robomimic"  # D4RL, or a Minari dataset of the same locomotion tasks
+    family = data.env_id.split("-")[0]
+    if d4rl and not args.target_return and family not in D4RL_TARGET_RETURNS:
+        raise common.DatasetError(f"no default target return for {data.env_id}: pass --target-return")
+    if d4rl:
+        default_target = D4RL_TARGET_RETURNS[family]
+    elif data.reward == "dense":  # shaped robomimic rewards: no published target, so the best demo's return
+        default_target = float(np.add.reduceat(data.rewards, data.traj_starts).max())
+    else:
+        default_target = ROBOMIMIC_TARGET_RETURN
+    return list(args.target_return or [default_target]), args.rtg_scale or (
+        1000.0 if d4rl else max(default_target, 1.0)
+    )
 
 
-def load_plain(path: Path):
-    """torch.load of tensors, numbers, strings and containers of them only (weights_only=True): a file
-    carrying any other pickled object is refused before that object is built, as building it can run code.
-    Loaded to the CPU, so that an error here is the file's; load_state_dict moves tensors to the parameters' device."""
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        found = re.search(r"GLOBAL (\S+)", str(err))
-        sys.exit(
-            f"error: {path} holds a pickled Python object ({found[1] if found else 'not a tensor'}), not loaded "
-            "since loading it can run code; a checkpoint of an older version must be resumed with that version"
+def evaluate_targets(model, envs, data, episodes, seed, targets, config, device) -> list:
+    """`evaluate` once per target return, with the run's K, rtg scale and precision: [(returns, scores), ...]."""
+    K, rtg_scale, precision = config["context_len"], config["rtg_scale"], config["precision"]
+    return [evaluate(model, envs, data, episodes, seed, t, rtg_scale, K, device, precision) for t in targets]
+
+
+def model_of(policy: dict) -> DecisionTransformer:
+    """The model a policy file holds (`save_policy`): rebuilt from its sizes, then its weights and buffers loaded."""
+    obs_dim, act_dim, c = policy["obs_dim"], policy["act_dim"], policy["config"]
+    placeholders = np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim)  # buffers, loaded below
+    sizes = c["embed_dim"], c["num_layers"], c["num_heads"], c["dropout"], c["max_ep_len"], c["last_timestep"]
+    model = DecisionTransformer(obs_dim, act_dim, *sizes, *placeholders, c["condition_on_return"])
+    model.load_state_dict(policy["model"])
+    return model
+
+
+def main(args: Args):
+    device = start(args)  # the bookkeeping block at the end of this file: --deterministic, --device, the seeds
+    if args.evaluate is not None:
+
+        def play(model, envs, data, n, seed, config):  # each --target-return (default: the run's), the first on top
+            targets = list(args.target_return or config["target_return"])
+            results = evaluate_targets(model, envs, data, n, seed, targets, config, device)
+            per_target = [
+                {
+                    "target_return": t,
+                    "returns": r.tolist(),
+                    "scores": s.tolist(),
+                    "mean": float(s.mean()),
+                    "std": float(s.std()),
+                }
+                for t, (r, s) in zip(targets, results)
+            ]
+            return (*results[0], {"target_return": targets[0], "per_target": per_target})
+
+        return evaluate_policy_file(args, device, model_of, play)
+    args = replace(args, dataset=args.dataset or "hopper-medium-replay")  # config.json records the one trained on
+    if args.context_len is not None and args.context_len < 1:
+        raise common.DatasetError(f"--context-len must be at least 1, got {args.context_len}")
+
+    # Data: sparse-reward trajectories (common.py) -> tensors on the device
+    data = common.load_dataset(
+        args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction, seed=args.seed
+    )
+    default_k = 20 if data.benchmark != "robomimic" else 1
+    K = args.context_len if args.context_len is not None else default_k
+    variant = (
+        (f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
+        + (f"__k{K}-noreturn" if not args.condition_on_return else f"__k{K}" if K != default_k else "")
+        + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else "")
+    )
+    run = Run(args, data.name, variant, device)  # the run folder; with --resume, its checkpoint
+    if run.summary:
+        return run.summary
+    device = run.device
+    targets, rtg_scale = evaluation_targets(args, data)
+    obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
+    obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
+    print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
+    rtg, observations, actions, timesteps, traj_end = trajectory_tensors(data, rtg_scale, device)
+
+    envs = data.make_envs(
+        min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers, args.capture_video
+    )
+    act_space, last_timestep = envs.action_space, int(data.traj_lengths.max()) - 1
+    sizes = args.embed_dim, args.num_layers, args.num_heads, args.dropout, args.max_ep_len, last_timestep
+    model = DecisionTransformer(
+        data.obs_dim, data.act_dim, *sizes, obs_mean, obs_std, act_space.low, act_space.high, args.condition_on_return
+    ).to(device)
+    # fused: the whole update in one kernel (the default runs several per parameter tensor)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay, fused=True)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: min((step + 1) / max(args.warmup_steps, 1), 1.0)
+    )
+    generator = torch.Generator(device=device).manual_seed(args.seed)
+    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")  # noqa: E731
+    # --deterministic: the math attention kernel in training, as the fused ones' backward passes add in a varying order
+    attention = (lambda: sdpa_kernel(SDPBackend.MATH)) if args.deterministic else contextlib.nullcontext
+    first_epoch = run.start(  # resumed: the checkpoint's state loaded into these (dropout: torch's generator)
+        data,
+        envs,
+        config={
+            "params": sum(p.numel() for p in model.parameters()),
+            "benchmark": data.benchmark,
+            "context_len": K,
+            "rtg_scale": rtg_scale,
+            "target_return": targets,
+            "last_timestep": int(model.last_timestep),
+        },
+        policy={"model": model},
+        state={"model": model, "optimizer": optimizer, "scheduler": scheduler},
+        generator=generator,
+    )
+
+    # Training loop
+    for epoch in range(first_epoch, args.epochs + 1):
+        t0 = time.perf_counter()
+        losses = torch.empty(args.steps_per_epoch, device=device)
+        for step in range(args.steps_per_epoch):
+            rows, mask = sample_windows(traj_end, K, args.batch_size, generator)  # (B, K) each
+            with autocast(), attention():
+                pred = model(rtg[rows], observations[rows], actions[rows], timesteps[rows])
+            loss = action_loss(pred, actions[rows], mask)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            losses[step] = loss.detach()
+        run.log_train(
+            epoch,
+            time.perf_counter() - t0,
+            {"action_loss": losses},
+            {"charts/learning_rate": scheduler.get_last_lr()[0]},
         )
-    except (RuntimeError, EOFError, OSError):
-        sys.exit(f"error: {path} is not a complete torch file (truncated, or not written by torch.save)")
+
+        if epoch % args.eval_every == 0 or epoch == args.epochs:
+            episodes = args.final_eval_episodes if epoch == args.epochs else args.eval_episodes
+            t0 = time.perf_counter()
+            results = evaluate_targets(model, envs, data, episodes, run.eval_seed, targets, run.config, device)
+            columns = {  # with several targets, each one's numbers too (the first's are the row's own)
+                f"{key}@{target:g}": float(values.mean())
+                for target, (returns, scores) in zip(targets, results)
+                if len(targets) > 1
+                for key, values in (("return_mean", returns), ("score", scores))
+            }
+            run.log_eval(epoch, episodes, time.perf_counter() - t0, *results[0], columns)
+        run.save_checkpoint(epoch)
+    return run.finish({"precision": args.precision, "context_len": K, "target_return": targets})
 
 
-def save_policy(path: Path, model, config, evaluation) -> None:
-    """A policy file: the model's weights and buffers (state normalization, action box, timestep clamp), what
-    rebuilds it, the run's config (K, rtg scale, targets) and the evaluation that chose it, all tensors,
-    numbers and strings: no optimizer state."""
-    policy = {
-        "algo": config["algo"],
-        "obs_dim": model.embed_state.in_features,
-        "act_dim": model.predict_action.out_features,
-        "config": config,
-        "evaluation": evaluation,
-        "model": {name: value.detach().cpu() for name, value in model.state_dict().items()},
-    }
-    save_atomic(path, lambda p: torch.save(policy, p))
+# =====================================================================================================================
+# Run bookkeeping: the same in every algorithm file, byte for byte (tests/test_layout.py holds the five copies equal).
+# The run folder and resume, policy files and --evaluate, devices, stop signals. Nothing here depends on the
+# algorithm: what does (its networks, how a policy file rebuilds one, how it is evaluated) is passed in.
+# =====================================================================================================================
 
 
-def load_policy(path: Path, device):
-    """(model, policy dict) of a file `save_policy` wrote for this algorithm; anything else exits with one line."""
-    algo = Path(__file__).stem
-    policy = load_plain(path)
-    if isinstance(policy, dict) and policy.get("algo", algo) != algo:
-        sys.exit(f"error: {path} is a policy of {policy['algo']}: evaluate it with algos/{policy['algo']}.py")
-    try:
-        obs_dim, act_dim, c = policy["obs_dim"], policy["act_dim"], policy["config"]
-        placeholders = np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim)  # buffers, loaded below
-        model = DecisionTransformer(
-            obs_dim,
-            act_dim,
-            c["embed_dim"],
-            c["num_layers"],
-            c["num_heads"],
-            c["dropout"],
-            c["max_ep_len"],
-            c["last_timestep"],
-            *placeholders,
-            c["condition_on_return"],
-        )
-        model.load_state_dict(policy["model"])
-    except (KeyError, TypeError, IndexError, RuntimeError):
-        sys.exit(f"error: {path} is not a policy file of {algo}.py (a run's policy_best.pt or policy_final.pt)")
-    return model.to(device), policy
-
-
-# --evaluate's default seeds, 10_000 x seed + 5_000 + i: the training evaluations play 10_000 x seed + i, i < 5_000
-FRESH_SEED_OFFSET = 5_000
-
-
-def evaluate_saved_policy(args: Args, device: torch.device) -> dict:
-    """--evaluate: play a policy file's model as the training evaluations do, for --eval-episodes episodes
-    from --eval-seed on, conditioned on each --target-return (default: the run's), and write their returns
-    and scores to evaluate_<policy>_<seed>.json beside it (the first target's at the top)."""
-    if args.resume:
-        sys.exit("error: --evaluate plays a saved policy and --resume continues a training run: pass one of them")
-    path = Path(args.evaluate)
-    path = path / "policy_final.pt" if path.is_dir() else path
-    if not path.is_file():
-        sys.exit(f"error: no policy file {path}")
-    if args.eval_episodes < 1:
-        sys.exit(f"error: --eval-episodes must be at least 1, got {args.eval_episodes}")
-    model, policy = load_policy(path, device)
-    config = policy["config"]
-    # the env and the score's scale come from the dataset: the run's own unless --dataset names another
-    dataset, env = (config["dataset"], config["env"]) if args.dataset is None else (args.dataset, None)
-    data = common.load_dataset(dataset, env=args.env or env, reward=config["reward"])
-    if (policy["obs_dim"], policy["act_dim"]) != (data.obs_dim, data.act_dim):
-        sys.exit(
-            f"error: {path} acts on {policy['obs_dim']}-dim states with {policy['act_dim']}-dim actions; "
-            f"{data.name}'s env has {data.obs_dim}-dim states and {data.act_dim}-dim actions"
-        )
-    seed = 10_000 * config["seed"] + FRESH_SEED_OFFSET if args.eval_seed is None else args.eval_seed
-    if args.eval_seed is None and args.eval_episodes > FRESH_SEED_OFFSET:
-        sys.exit(f"error: over {FRESH_SEED_OFFSET} episodes reach the next seed's training seeds: pass --eval-seed")
-    targets = list(args.target_return or config["target_return"])
-
-    envs = data.make_envs(min(args.eval_envs, args.eval_episodes), args.eval_workers, args.capture_video)
-    results = [
-        evaluate(
-            model,
-            envs,
-            data,
-            args.eval_episodes,
-            seed,
-            target,
-            config["rtg_scale"],
-            config["context_len"],
-            device,
-            config["precision"],
-        )
-        for target in targets
-    ]
-    name = f"evaluate_{path.stem}_{seed}"
-    if args.capture_video:
-        envs.save_video(path.parent / "videos" / f"{name}.mp4")
-    envs.close()
-    per_target = [
-        {
-            "target_return": t,
-            "returns": r.tolist(),
-            "scores": s.tolist(),
-            "mean": float(s.mean()),
-            "std": float(s.std()),
-        }
-        for t, (r, s) in zip(targets, results)
-    ]
-    returns, scores = results[0]
-    result = {
-        "policy": path.name,
-        "algo": policy["algo"],
-        "dataset": data.name,
-        "score_name": data.score_name,
-        "episodes": args.eval_episodes,
-        "eval_seed": seed,
-        "seed_offset": seed - 10_000 * config["seed"],  # from the training evaluations' first seed
-        "seeds": list(range(seed, seed + args.eval_episodes)),
-        **per_target[0],
-        "return_mean": float(returns.mean()),
-        "per_target": per_target,
-        "chosen_by": policy["evaluation"],  # the training evaluation after which the policy was saved
-    }
-    out = path.parent / f"{name}.json"
-    save_atomic(out, lambda p: p.write_text(json.dumps(result, indent=2)))
-    print(f"score {result['mean']:.3f} ± {result['std']:.3f} on {args.eval_episodes} episodes -> {out}")
-    return result
-
-
-def hardware_name(device) -> str:
-    """What the run computes on, for report.py's provenance table: the GPU's name on cuda, else the CPU's model."""
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:  # not Linux
-        pass
-    return platform.processor() or "unknown CPU"
+def start(args) -> torch.device:
+    """What every run does before it opens the data: floats, kernels, the device (checked), the seeds."""
+    # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 arithmetic on them
+    # is slow, and robomimic states near 0 (1e-33) drive weights and Adam's state there (docs/speed.md)
+    torch.set_flush_denormal(True)
+    if args.deterministic:  # CUDA kernels that add in a varying order are replaced or refused
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # read when cuBLAS starts: before any CUDA work
+        torch.use_deterministic_algorithms(True)
+    device = resolve_device(args.device)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    return device
 
 
 def resolve_device(name: Optional[str]) -> torch.device:
@@ -533,6 +544,329 @@ def resume_device(name: Optional[str], checkpoint: dict, path: Path) -> torch.de
     return device
 
 
+def hardware_name(device) -> str:
+    """What the run computes on, for report.py's provenance table: the GPU's name on cuda, else the CPU's model."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:  # not Linux
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def save_atomic(path: Path, write) -> None:
+    """Write through a temporary file and rename, so a kill never leaves half a file."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:  # a stop signal in the middle of write() leaves no .tmp behind
+        tmp.unlink(missing_ok=True)
+
+
+def load_plain(path: Path):
+    """torch.load of tensors, numbers, strings and containers of them only (weights_only=True): a file
+    carrying any other pickled object is refused before that object is built, as building it can run code.
+    Loaded to the CPU, so that an error here is the file's; load_state_dict moves tensors to the parameters' device."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        found = re.search(r"GLOBAL (\S+)", str(err))
+        sys.exit(
+            f"error: {path} holds a pickled Python object ({found[1] if found else 'not a tensor'}), not loaded "
+            "since loading it can run code; a checkpoint of an older version must be resumed with that version"
+        )
+    except (RuntimeError, EOFError, OSError):
+        sys.exit(f"error: {path} is not a complete torch file (truncated, or not written by torch.save)")
+
+
+def save_policy(path: Path, config: dict, evaluation: dict, obs_dim: int, act_dim: int, nets: dict) -> None:
+    """A policy file: each network's weights and buffers (state normalization, action box, ...) under its name,
+    what rebuilds it, the run's config and the evaluation that chose it, all tensors, numbers and strings."""
+    policy = {
+        "algo": config["algo"],
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "config": config,
+        "evaluation": evaluation,
+    }
+    for name, net in nets.items():
+        policy[name] = {key: value.detach().cpu() for key, value in net.state_dict().items()}
+    save_atomic(path, lambda p: torch.save(policy, p))
+
+
+def load_policy(path: Path, device, rebuild):
+    """(network, policy dict) of a file `save_policy` wrote for this algorithm, the network made by
+    `rebuild(policy)`; anything else exits with one line."""
+    algo = Path(__file__).stem
+    policy = load_plain(path)
+    if isinstance(policy, dict) and policy.get("algo", algo) != algo:
+        sys.exit(f"error: {path} is a policy of {policy['algo']}: evaluate it with algos/{policy['algo']}.py")
+    try:
+        net = rebuild(policy)
+    except (KeyError, TypeError, IndexError, RuntimeError):
+        sys.exit(f"error: {path} is not a policy file of {algo}.py (a run's policy_best.pt or policy_final.pt)")
+    return net.to(device), policy
+
+
+# --evaluate's default seeds, 10_000 x seed + 5_000 + i: the training evaluations play 10_000 x seed + i, i < 5_000
+FRESH_SEED_OFFSET = 5_000
+
+
+def evaluate_policy_file(args, device: torch.device, rebuild, play) -> dict:
+    """--evaluate: play a policy file's network as the training evaluations do, for --eval-episodes episodes from
+    --eval-seed on, and write their returns and scores to evaluate_<policy>_<seed>.json beside it.
+    `play(net, envs, data, episodes, seed, config)` gives (returns, scores, more entries of that file)."""
+    if args.resume:
+        sys.exit("error: --evaluate plays a saved policy and --resume continues a training run: pass one of them")
+    path = Path(args.evaluate)
+    path = path / "policy_final.pt" if path.is_dir() else path
+    if not path.is_file():
+        sys.exit(f"error: no policy file {path}")
+    if args.eval_episodes < 1:
+        sys.exit(f"error: --eval-episodes must be at least 1, got {args.eval_episodes}")
+    net, policy = load_policy(path, device, rebuild)
+    config = policy["config"]
+    # the env and the score's scale come from the dataset: the run's own unless --dataset names another
+    dataset, env = (config["dataset"], config["env"]) if args.dataset is None else (args.dataset, None)
+    data = common.load_dataset(dataset, env=args.env or env, reward=config["reward"])
+    if (policy["obs_dim"], policy["act_dim"]) != (data.obs_dim, data.act_dim):
+        sys.exit(
+            f"error: {path} acts on {policy['obs_dim']}-dim states with {policy['act_dim']}-dim actions; "
+            f"{data.name}'s env has {data.obs_dim}-dim states and {data.act_dim}-dim actions"
+        )
+    seed = 10_000 * config["seed"] + FRESH_SEED_OFFSET if args.eval_seed is None else args.eval_seed
+    if args.eval_seed is None and args.eval_episodes > FRESH_SEED_OFFSET:
+        sys.exit(f"error: over {FRESH_SEED_OFFSET} episodes reach the next seed's training seeds: pass --eval-seed")
+
+    envs = data.make_envs(min(args.eval_envs, args.eval_episodes), args.eval_workers, args.capture_video)
+    returns, scores, more = play(net, envs, data, args.eval_episodes, seed, config)
+    name = f"evaluate_{path.stem}_{seed}"
+    if args.capture_video:
+        envs.save_video(path.parent / "videos" / f"{name}.mp4")
+    envs.close()
+    result = {
+        "policy": path.name,
+        "algo": policy["algo"],
+        "dataset": data.name,
+        "score_name": data.score_name,
+        "episodes": args.eval_episodes,
+        "eval_seed": seed,
+        "seed_offset": seed - 10_000 * config["seed"],  # from the training evaluations' first seed
+        "seeds": list(range(seed, seed + args.eval_episodes)),
+        "returns": returns.tolist(),
+        "scores": scores.tolist(),
+        "mean": float(scores.mean()),
+        "std": float(scores.std()),
+        "return_mean": float(returns.mean()),
+        **more,
+        "chosen_by": policy["evaluation"],  # the training evaluation after which the policy was saved
+    }
+    out = path.parent / f"{name}.json"
+    save_atomic(out, lambda p: p.write_text(json.dumps(result, indent=2)))
+    print(f"score {result['mean']:.3f} ± {result['std']:.3f} on {args.eval_episodes} episodes -> {out}")
+    return result
+
+
+EVAL_COLUMNS = ["epoch", "step", "wall_s", "return_mean", "return_std", "score"]  # evals.csv's, before any of `columns`
+
+
+class Run:
+    """A run's folder, written as it goes: config.json at its start, checkpoint.pt after every epoch (all that a
+    resumed run needs to continue exactly), evals.csv and policy_best.pt after every evaluation, policy_final.pt
+    and summary.json at its end; and its wandb run with --track."""
+
+    def __init__(self, args, dataset: str, variant: str, device: torch.device):
+        """The folder (runs/<algo>__<dataset><variant>__s<seed>, named as benchmark.sh does) and, with --resume, its
+        checkpoint; `summary` is set if that run is finished already."""
+        self.args, self.algo = args, Path(__file__).stem
+        self.dir = Path(args.run_dir or f"runs/{self.algo}__{dataset}{variant}__s{args.seed}")
+        self.checkpoint_path = self.dir / "checkpoint.pt"
+        self.eval_seed = 10_000 * args.seed  # every training evaluation plays seeds eval_seed + 0, 1, ...
+        self.summary = None
+        if (self.dir / "summary.json").exists() and args.resume:
+            print(f"{self.dir} is finished already (summary.json exists)")
+            self.summary = json.loads((self.dir / "summary.json").read_text())
+            return
+        if self.checkpoint_path.exists() and not args.resume:
+            sys.exit(f"error: {self.dir} holds a run already: pass --resume to continue it, or delete the folder")
+        self.checkpoint = load_plain(self.checkpoint_path) if args.resume and self.checkpoint_path.exists() else None
+        # before any tensor goes to a device: a resumed run continues on the device type it began on
+        self.device = device if self.checkpoint is None else resume_device(args.device, self.checkpoint, self.dir)
+
+    def start(self, data, envs, config: dict, policy: dict, state: dict, generator: torch.Generator) -> int:
+        """Load the checkpoint into `state` (objects with a state_dict) and `generator`, write config.json (the
+        args, the resolved device, `config`), open wandb; the first epoch to train. `policy`: the networks that
+        policy files keep, by name."""
+        self.data, self.envs, self.policy, self.state, self.generator = data, envs, policy, state, generator
+        self.epoch, self.evals, self.clock, self.wandb_id = 0, [], {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}, None
+        if self.checkpoint is not None:
+            ckpt = self.checkpoint
+            for name, obj in state.items():
+                obj.load_state_dict(ckpt[name])
+            generator.set_state(ckpt["generator"].cpu())
+            if "torch_rng" in ckpt:  # torch's own generators, which dropout draws from (older checkpoints: none)
+                torch.set_rng_state(ckpt["torch_rng"].cpu())
+                if self.device.type == "cuda":
+                    torch.cuda.set_rng_state(ckpt["cuda_rng"].cpu(), self.device)
+            self.epoch, self.evals, self.clock, self.wandb_id = (
+                ckpt[k] for k in ("epoch", "evals", "clock", "wandb_id")
+            )
+            print(f"resuming {self.dir} after epoch {self.epoch}")
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.config = {
+            **asdict(self.args),
+            "device": str(self.device),  # the device used, --device's default resolved
+            "algo": self.algo,
+            **config,
+            "num_trajectories": self.data.num_trajectories,
+            "num_transitions": len(self.data.observations),
+            "eval_workers": len(envs.workers),
+            "hardware": hardware_name(self.device),
+        }
+        save_atomic(self.dir / "config.json", lambda p: p.write_text(json.dumps(self.config, indent=2)))
+        self.wandb = None
+        if self.args.track:
+            import wandb
+
+            wandb.init(
+                project=self.args.wandb_project,
+                name=self.dir.name,
+                id=self.wandb_id,
+                resume="allow",
+                config=self.config,
+                dir=self.dir,
+            )
+            self.wandb, self.wandb_id = wandb, wandb.run.id  # the id is kept: a resumed run logs to the same wandb run
+        self.started, self.wall_before = time.perf_counter(), self.clock["wall_s"]
+        steps = self.args.steps_per_epoch
+        self.bar = tqdm(
+            total=self.args.epochs * steps, initial=self.epoch * steps, desc=f"{self.algo} {self.data.name}"
+        )
+        return self.epoch + 1
+
+    def wall_s(self) -> float:  # seconds of training and evaluation, summed over resumed sessions
+        return self.wall_before + time.perf_counter() - self.started
+
+    def log_train(self, epoch: int, seconds: float, losses: dict, charts: dict = {}, shown=None) -> None:
+        """After an epoch's `seconds` of training: stop if a loss (`losses`: name -> (steps_per_epoch,) tensor) is not
+        finite; the progress bar (`shown` losses, default all) and wandb (all losses, and `charts`)."""
+        values = torch.stack(list(losses.values()), 1)  # (steps_per_epoch, losses)
+        bad = torch.nonzero(~torch.isfinite(values).all(1))
+        if len(bad):  # checked once per epoch so the GPU is not synchronized every step
+            bad_step = (epoch - 1) * self.args.steps_per_epoch + int(bad[0, 0]) + 1
+            name, value = next((n, v) for n, v in zip(losses, values[bad[0, 0]].tolist()) if not math.isfinite(v))
+            named = f" ({name})" if len(losses) > 1 else ""
+            kept = (
+                f"the last good checkpoint is {self.checkpoint_path}"
+                if self.checkpoint_path.exists()
+                else "no checkpoint was written yet"
+            )
+            sys.exit(f"error: the loss became {value}{named} at gradient step {bad_step}; {kept}")
+        self.clock["train_s"] += seconds
+        means = dict(zip(losses, values.mean(0).tolist()))
+        self.bar.update(self.args.steps_per_epoch)
+        self.bar.set_postfix({name: f"{means[name]:.4g}" for name in shown or means})
+        if self.wandb:
+            self.wandb.log(
+                {
+                    **{f"losses/{name}": value for name, value in means.items()},
+                    **charts,
+                    "charts/grad_steps_per_s": epoch * self.args.steps_per_epoch / self.clock["train_s"],
+                },
+                step=epoch * self.args.steps_per_epoch,
+            )
+
+    def log_eval(self, epoch: int, episodes: int, seconds: float, returns, scores, columns: dict = {}) -> None:
+        """After an evaluation of `seconds`: its video, its row of evals.csv (with `columns` after the usual ones),
+        wandb, the log line, and policy_best.pt if it has the best score so far (the summary's best_score)."""
+        t0 = time.perf_counter()
+        step = epoch * self.args.steps_per_epoch
+        video = self.envs.save_video(self.dir / "videos" / f"{step}.mp4") if self.args.capture_video else None
+        self.clock["eval_s"] += seconds + time.perf_counter() - t0
+        row = {
+            "epoch": epoch,
+            "step": step,
+            "wall_s": round(self.wall_s(), 3),
+            "return_mean": float(returns.mean()),  # plain floats: the checkpoint loads with weights_only=True
+            "return_std": float(returns.std()),
+            "score": float(scores.mean()),
+            **columns,
+        }
+        self.evals.append(row)
+        if self.wandb:
+            if video:
+                self.wandb.log({"media/video": self.wandb.Video(str(video), format="mp4")}, step=step)
+            self.wandb.log({f"charts/{k}": row[k] for k in ("score", "return_mean", *columns)}, step=step)
+        self.bar.write(
+            f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}"
+        )
+
+        def write_evals(path):
+            with open(path, "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(row))
+                writer.writeheader()
+                writer.writerows(self.evals)
+
+        save_atomic(self.dir / "evals.csv", write_evals)
+        if row["score"] > max((r["score"] for r in self.evals[:-1]), default=-np.inf):
+            self.save_policy("policy_best.pt", {**row, "episodes": episodes, "seed": self.eval_seed})
+
+    def save_policy(self, name: str, evaluation: dict) -> None:
+        data = self.data
+        save_policy(self.dir / name, self.config, evaluation, data.obs_dim, data.act_dim, self.policy)
+
+    def save_checkpoint(self, epoch: int) -> None:
+        """Every epoch, not only at evaluations: a run stopped by its cluster loses at most one epoch."""
+        self.clock["wall_s"] = self.wall_s()
+        cuda = self.device.type == "cuda"
+        ckpt = {
+            **{name: obj.state_dict() for name, obj in self.state.items()},
+            "generator": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state(self.device) if cuda else None,
+            "device": self.device.type,  # a resumed run continues on this type (resume_device)
+            "epoch": epoch,
+            "evals": self.evals,
+            "clock": self.clock,
+            "wandb_id": self.wandb_id,
+        }
+        save_atomic(self.checkpoint_path, lambda p: torch.save(ckpt, p))
+
+    def finish(self, summary: dict = {}) -> dict:
+        """After the last epoch: policy_final.pt, and summary.json (the usual entries, then `summary`'s)."""
+        self.bar.close()
+        self.envs.close()
+        last, args = self.evals[-1], self.args
+        self.save_policy("policy_final.pt", {**last, "episodes": args.final_eval_episodes, "seed": self.eval_seed})
+        summary = {
+            "algo": self.algo,
+            "dataset": self.data.name,
+            "seed": args.seed,
+            "score": self.data.score_name,
+            "best_score": max(r["score"] for r in self.evals),
+            "final_score": last["score"],
+            "final_return_mean": last["return_mean"],
+            "params": self.config["params"],
+            "train_seconds": self.clock["train_s"],
+            "eval_seconds": self.clock["eval_s"],
+            "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(self.clock["train_s"], 1e-9),
+            "num_trajectories": self.data.num_trajectories,
+            "num_transitions": len(self.data.observations),
+            **summary,
+            **{f"final_{k}": last[k] for k in last if k not in EVAL_COLUMNS},
+        }
+        save_atomic(self.dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+        if self.wandb:
+            self.wandb.summary.update(summary)
+            self.wandb.finish()
+        print(f"best score {summary['best_score']:.3f}, final score {summary['final_score']:.3f} -> {self.dir}")
+        return summary
+
+
 class Stopped(Exception):
     """SIGUSR1 (benchmark.sh's SLURM tasks get it before their time limit) or SIGTERM (preemption)."""
 
@@ -542,296 +876,6 @@ STOPPED_EXIT = 75  # EX_TEMPFAIL, "try again later": benchmark.sh's SLURM task r
 
 def raise_stopped(signum, frame):
     raise Stopped(signal.Signals(signum).name)
-
-
-def main(args: Args):
-    # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 arithmetic on them
-    # is slow, and robomimic states near 0 (1e-33) drive weights and Adam's state there (docs/speed.md)
-    torch.set_flush_denormal(True)
-    if args.deterministic:  # CUDA kernels that add in a varying order are replaced or refused
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # read when cuBLAS starts: before any CUDA work
-        torch.use_deterministic_algorithms(True)
-        # the math attention kernel: the fused ones' backward passes add in an order that varies
-        for backend in (
-            torch.backends.cuda.enable_flash_sdp,
-            torch.backends.cuda.enable_mem_efficient_sdp,
-            torch.backends.cuda.enable_cudnn_sdp,
-        ):
-            backend(False)
-    device = resolve_device(args.device)
-    torch.manual_seed(args.seed)
-    np.random.seed(args.seed)
-    if args.evaluate is not None:
-        return evaluate_saved_policy(args, device)
-    args = replace(args, dataset=args.dataset or "hopper-medium-replay")  # config.json records the one trained on
-
-    if args.context_len is not None and args.context_len < 1:
-        raise common.DatasetError(f"--context-len must be at least 1, got {args.context_len}")
-
-    # Data: sparse-reward trajectories (common.py) -> tensors on the device
-    data = common.load_dataset(
-        args.dataset, env=args.env, reward=args.reward, data_fraction=args.data_fraction, seed=args.seed
-    )
-    algo = Path(__file__).stem
-    d4rl = data.benchmark != "robomimic"  # D4RL, or a Minari dataset of the same locomotion tasks
-    default_k = 20 if d4rl else 1
-    K = args.context_len if args.context_len is not None else default_k
-    variant = (
-        (f"__{args.reward}" if args.reward != "sparse" else "")  # benchmark.sh's names for the settings
-        + (f"__k{K}-noreturn" if not args.condition_on_return else f"__k{K}" if K != default_k else "")
-        + (f"__frac{100 * args.data_fraction:g}" if args.data_fraction < 1 else "")
-    )
-    run_dir = Path(args.run_dir or f"runs/{algo}__{data.name}{variant}__s{args.seed}")  # no two settings share one
-    checkpoint_path = run_dir / "checkpoint.pt"
-    if (run_dir / "summary.json").exists() and args.resume:
-        print(f"{run_dir} is finished already (summary.json exists)")
-        return json.loads((run_dir / "summary.json").read_text())
-    if checkpoint_path.exists() and not args.resume:
-        sys.exit(f"error: {run_dir} holds a run already: pass --resume to continue it, or delete the folder")
-    ckpt = load_plain(checkpoint_path) if args.resume and checkpoint_path.exists() else None
-    if ckpt is not None:  # before any tensor goes to a device: the run continues on the one it began on
-        device = resume_device(args.device, ckpt, checkpoint_path)
-    family = data.env_id.split("-")[0]
-    if d4rl and not args.target_return and family not in D4RL_TARGET_RETURNS:
-        raise common.DatasetError(f"no default target return for {data.env_id}: pass --target-return")
-    if d4rl:
-        default_target = D4RL_TARGET_RETURNS[family]
-    elif data.reward == "dense":  # shaped robomimic rewards: no published target, so the best demo's return
-        default_target = float(np.add.reduceat(data.rewards, data.traj_starts).max())
-    else:
-        default_target = ROBOMIMIC_TARGET_RETURN
-    rtg_scale = args.rtg_scale or (1000.0 if d4rl else max(default_target, 1.0))
-    targets = list(args.target_return or [default_target])
-    obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
-    obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
-    print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
-    rtg, observations, actions, timesteps, traj_end = trajectory_tensors(data, rtg_scale, device)
-
-    envs = data.make_envs(
-        min(args.eval_envs, max(args.eval_episodes, args.final_eval_episodes)), args.eval_workers, args.capture_video
-    )
-    act_space = envs.action_space
-    model = DecisionTransformer(
-        data.obs_dim,
-        data.act_dim,
-        args.embed_dim,
-        args.num_layers,
-        args.num_heads,
-        args.dropout,
-        args.max_ep_len,
-        int(data.traj_lengths.max()) - 1,
-        obs_mean,
-        obs_std,
-        act_space.low,
-        act_space.high,
-        args.condition_on_return,
-    ).to(device)
-    # fused: the whole update in one kernel (the default runs several per parameter tensor)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=args.learning_rate, weight_decay=args.weight_decay, fused=True)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: min((step + 1) / max(args.warmup_steps, 1), 1.0)
-    )
-    generator = torch.Generator(device=device).manual_seed(args.seed)
-    params = sum(p.numel() for p in model.parameters())
-    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")  # noqa: E731
-
-    # State of the run: everything a resumed run needs to continue exactly (dropout draws from torch's global RNG)
-    start_epoch, evals, clock = 0, [], {"train_s": 0.0, "eval_s": 0.0, "wall_s": 0.0}
-    wandb_id = None
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        generator.set_state(ckpt["generator"].cpu())
-        torch.set_rng_state(ckpt["torch_rng"].cpu())
-        if device.type == "cuda":
-            torch.cuda.set_rng_state(ckpt["cuda_rng"].cpu(), device)
-        start_epoch, evals, clock, wandb_id = ckpt["epoch"], ckpt["evals"], ckpt["clock"], ckpt["wandb_id"]
-        print(f"resuming {run_dir} after epoch {start_epoch}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    config = {
-        **asdict(args),
-        "device": str(device),  # the device used, --device's default resolved
-        "algo": algo,
-        "params": params,
-        "num_trajectories": data.num_trajectories,
-        "num_transitions": len(data.observations),
-        "benchmark": data.benchmark,
-        "context_len": K,
-        "rtg_scale": rtg_scale,
-        "target_return": targets,
-        "last_timestep": int(model.last_timestep),
-        "eval_workers": len(envs.workers),
-        "hardware": hardware_name(device),
-    }
-    save_atomic(run_dir / "config.json", lambda p: p.write_text(json.dumps(config, indent=2)))
-    if args.track:
-        import wandb
-
-        wandb.init(
-            project=args.wandb_project, name=run_dir.name, id=wandb_id, resume="allow", config=config, dir=run_dir
-        )
-        wandb_id = wandb.run.id  # kept in the checkpoint so a resumed run logs to the same wandb run
-
-    started, wall_before = time.perf_counter(), clock["wall_s"]
-
-    def wall_s():  # seconds of training and evaluation, summed over resumed sessions
-        return wall_before + time.perf_counter() - started
-
-    per_target = (
-        [f"{key}@{target:g}" for target in targets for key in ("return_mean", "score")] if len(targets) > 1 else []
-    )
-
-    train_eval_seed = 10_000 * args.seed  # every training evaluation plays seeds train_eval_seed + 0, 1, ...
-
-    def log_eval(epoch, num_episodes):
-        t0 = time.perf_counter()
-        results = [
-            evaluate(model, envs, data, num_episodes, train_eval_seed, target, rtg_scale, K, device, args.precision)
-            for target in targets
-        ]
-        video = (
-            envs.save_video(run_dir / "videos" / f"{epoch * args.steps_per_epoch}.mp4") if args.capture_video else None
-        )
-        clock["eval_s"] += time.perf_counter() - t0
-        (returns, scores) = results[0]
-        row = {
-            "epoch": epoch,
-            "step": epoch * args.steps_per_epoch,
-            "wall_s": round(wall_s(), 3),
-            "return_mean": float(returns.mean()),  # plain floats: the checkpoint loads with weights_only=True
-            "return_std": float(returns.std()),
-            "score": float(scores.mean()),
-        }
-        if per_target:
-            for target, (returns, scores) in zip(targets, results):
-                row[f"return_mean@{target:g}"], row[f"score@{target:g}"] = float(returns.mean()), float(scores.mean())
-        evals.append(row)
-        if args.track:
-            if video:
-                wandb.log({"media/video": wandb.Video(str(video), format="mp4")}, step=row["step"])
-            wandb.log(
-                {
-                    "charts/score": row["score"],
-                    "charts/return_mean": row["return_mean"],
-                    **{f"charts/{key}": row[key] for key in per_target},
-                },
-                step=row["step"],
-            )
-        return row
-
-    def write_evals(path):
-        with open(path, "w", newline="") as f:
-            writer = csv.DictWriter(
-                f, fieldnames=["epoch", "step", "wall_s", "return_mean", "return_std", "score", *per_target]
-            )
-            writer.writeheader()
-            writer.writerows(evals)
-
-    # Training loop
-    bar = tqdm(
-        total=args.epochs * args.steps_per_epoch, initial=start_epoch * args.steps_per_epoch, desc=f"{algo} {data.name}"
-    )
-    for epoch in range(start_epoch + 1, args.epochs + 1):
-        epoch_start = time.perf_counter()
-        losses = torch.empty(args.steps_per_epoch, device=device)
-        for step in range(args.steps_per_epoch):
-            rows, mask = sample_windows(traj_end, K, args.batch_size, generator)  # (B, K) each
-            with autocast():
-                pred = model(rtg[rows], observations[rows], actions[rows], timesteps[rows])
-            loss = action_loss(pred, actions[rows], mask)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            losses[step] = loss.detach()
-        bad = torch.nonzero(~torch.isfinite(losses))
-        if len(bad):  # checked once per epoch so the GPU is not synchronized every step
-            bad_step = (epoch - 1) * args.steps_per_epoch + int(bad[0]) + 1
-            kept = (
-                f"the last good checkpoint is {checkpoint_path}"
-                if checkpoint_path.exists()
-                else "no checkpoint was written yet"
-            )
-            sys.exit(f"error: the loss became {losses[bad[0]].item()} at gradient step {bad_step}; {kept}")
-        clock["train_s"] += time.perf_counter() - epoch_start
-        bar.update(args.steps_per_epoch)
-        bar.set_postfix(loss=f"{losses.mean().item():.4f}")
-        if args.track:
-            wandb.log(
-                {
-                    "losses/action_loss": losses.mean().item(),
-                    "charts/learning_rate": scheduler.get_last_lr()[0],
-                    "charts/grad_steps_per_s": epoch * args.steps_per_epoch / clock["train_s"],
-                },
-                step=epoch * args.steps_per_epoch,
-            )
-
-        if epoch % args.eval_every == 0 or epoch == args.epochs:
-            num_episodes = args.final_eval_episodes if epoch == args.epochs else args.eval_episodes
-            row = log_eval(epoch, num_episodes)
-            bar.write(
-                f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}"
-            )
-            save_atomic(run_dir / "evals.csv", write_evals)
-            if row["score"] > max((r["score"] for r in evals[:-1]), default=-np.inf):  # the summary's best_score
-                save_policy(
-                    run_dir / "policy_best.pt",
-                    model,
-                    config,
-                    {**row, "episodes": num_episodes, "seed": train_eval_seed},
-                )
-        # every epoch, not only at evaluations: a run stopped by its cluster loses at most one epoch
-        clock["wall_s"] = wall_s()
-        ckpt = {
-            "model": model.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(),
-            "generator": generator.get_state(),
-            "torch_rng": torch.get_rng_state(),
-            "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
-            "device": device.type,  # a resumed run continues on this type (resume_device)
-            "epoch": epoch,
-            "evals": evals,
-            "clock": clock,
-            "wandb_id": wandb_id,
-        }
-        save_atomic(checkpoint_path, lambda p: torch.save(ckpt, p))
-    bar.close()
-    envs.close()
-    save_policy(
-        run_dir / "policy_final.pt",
-        model,
-        config,
-        {**evals[-1], "episodes": args.final_eval_episodes, "seed": train_eval_seed},
-    )
-
-    summary = {
-        "algo": algo,
-        "dataset": data.name,
-        "seed": args.seed,
-        "score": data.score_name,
-        "best_score": max(r["score"] for r in evals),
-        "final_score": evals[-1]["score"],
-        "final_return_mean": evals[-1]["return_mean"],
-        "params": params,
-        "train_seconds": clock["train_s"],
-        "eval_seconds": clock["eval_s"],
-        "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(clock["train_s"], 1e-9),
-        "num_trajectories": data.num_trajectories,
-        "num_transitions": len(data.observations),
-        "precision": args.precision,
-        "context_len": K,
-        "target_return": targets,
-        **{f"final_{key}": evals[-1][key] for key in per_target},
-    }
-    save_atomic(run_dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
-    if args.track:
-        wandb.summary.update(summary)
-        wandb.finish()
-    print(f"best score {summary['best_score']:.3f}, final score {summary['final_score']:.3f} -> {run_dir}")
-    return summary
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from fixtures import read_evals
 from test_policy import MODULES, SCRIPTS, assert_one_error_line, run_script, tiny_args
 from test_runs import one_torch_thread, tensors  # noqa: F401 (an autouse fixture: one torch thread)
 
@@ -249,11 +250,15 @@ def test_deterministic_runs_equal_default_runs_on_the_cpu(script, d4rl_file, tmp
     MODULES[script].main(tiny_args(script, d4rl_file, tmp_path / "deterministic", epochs=2, deterministic=True))
     assert torch.are_deterministic_algorithms_enabled()
     assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
-    if FAMILY[script] == "dt":  # only the math attention kernel is left
-        assert not torch.backends.cuda.flash_sdp_enabled() and not torch.backends.cuda.mem_efficient_sdp_enabled()
+    # DT's math attention kernel is chosen for its training steps only: the process's kernels stay as they were
+    assert torch.backends.cuda.flash_sdp_enabled() and torch.backends.cuda.mem_efficient_sdp_enabled()
     ours = tensors(torch.load(tmp_path / "deterministic" / "checkpoint.pt", weights_only=True))
     theirs = tensors(torch.load(tmp_path / "default" / "checkpoint.pt", weights_only=True))
     assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)
+    # and the evaluations played the same episodes to the same numbers
+    played = [[{k: v for k, v in row.items() if k != "wall_s"} for row in read_evals(tmp_path / name)]
+              for name in ("deterministic", "default")]  # fmt: skip
+    assert played[0] == played[1]
 
 
 @pytest.mark.parametrize("script", ["dt", "fdt"])

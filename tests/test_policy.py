@@ -125,11 +125,11 @@ def test_a_dt_policy_file_is_small(trained):
     run = trained("dt")
     policy = torch.load(run / "policy_final.pt", weights_only=True)
     saved = sum(v.numel() for v in policy["model"].values())
-    model, _ = dt.load_policy(run / "policy_final.pt", torch.device("cpu"))
+    model, _ = dt.load_policy(run / "policy_final.pt", torch.device("cpu"), dt.model_of)
     assert saved == sum(v.numel() for v in model.state_dict().values())
     paper = dt.DecisionTransformer(11, 3, 128, 3, 1, 0.1, 1000, 999, np.zeros(11), np.ones(11), -np.ones(3), np.ones(3))
     path = run.parent / "paper_size.pt"
-    dt.save_policy(path, paper, {"algo": "dt"}, {})
+    dt.save_policy(path, {"algo": "dt"}, {}, 11, 3, {"model": paper})
     assert 2.5e6 < path.stat().st_size < 3.5e6
 
 
