@@ -452,6 +452,17 @@ def checked_array(
     return array
 
 
+def _one_length(where: str, arrays: dict[str, np.ndarray]) -> int:
+    """The number of rows all `arrays` have, at least 1; otherwise a one-line DatasetError naming the odd ones."""
+    lengths = {k: len(a) for k, a in arrays.items()}
+    most = max(set(lengths.values()), key=list(lengths.values()).count)
+    if odd := [f"{k} {n}" for k, n in lengths.items() if n != most]:
+        raise DatasetError(f"{where} has arrays of different lengths: {', '.join(odd)} rows, the others {most}")
+    if not most:
+        raise DatasetError(f"{where} holds no transitions")
+    return most
+
+
 def _demo_index(name: str) -> int:
     match = re.fullmatch(r"demo_(\d+)", name)
     return int(match.group(1)) if match else -1
@@ -519,11 +530,7 @@ def load_d4rl(path: Path, name: str, env: str | None = None, reward: str = "spar
         "rewards": checked_array(f"{path}: rewards", raw["rewards"], 1, dtype=np.float64),
         **{k: checked_array(f"{path}: {k}", raw[k], 1, dtype=bool) for k in ("terminals", "timeouts")},
     }
-    lengths = {k: len(a) for k, a in arrays.items()}
-    if len(set(lengths.values())) != 1:
-        raise DatasetError(f"{path} has arrays of different lengths: {lengths}")
-    if not lengths["observations"]:
-        raise DatasetError(f"{path} holds no transitions")
+    _one_length(str(path), arrays)
     terminals = arrays["terminals"]
     starts, lengths = trajectory_bounds(terminals | arrays["timeouts"])
     sparse = sparsify(arrays["rewards"], starts, lengths)
@@ -575,12 +582,7 @@ def load_robomimic(path: Path, name: str, reward: str = "sparse") -> OfflineData
                 arrays[k] = checked_array(f"{where}/{k}", group[k][()], rank, widths.get(of), dtype, row)
                 if rank == 2:
                     widths.setdefault(of, arrays[k].shape[1])
-            steps = {k: len(a) for k, a in arrays.items()}
-            if len(set(steps.values())) != 1:
-                raise DatasetError(f"{where} has arrays of different lengths: {steps}")
-            if not steps["actions"]:
-                raise DatasetError(f"{where} holds no steps")
-            row += steps["actions"]
+            row += _one_length(where, arrays)
             for o in ("obs", "next_obs"):
                 parts[o].append(np.concatenate([arrays[f"{o}/{k}"] for k in ROBOMIMIC_OBS_KEYS], axis=1))
             for k in ("actions", "rewards", "dones"):
@@ -628,15 +630,16 @@ def robomimic_env_args(path: Path, raw) -> dict:
         env_args = json.loads(raw)
     except (TypeError, ValueError) as err:  # not text (a number, an array), or text that is not JSON
         raise DatasetError(f"{where} is not JSON ({err}), expected robosuite.make's arguments") from None
+    names = {str: "text", dict: "a JSON object", list: "a list", int: "a number", float: "a number"}
     for key, kind in ROBOMIMIC_ENV_ARGS.items():
         value = env_args
         for part in key.split("/"):
             value = value.get(part) if isinstance(value, dict) else None
         if not isinstance(value, kind):
             found = "no " + key if value is None else f"{key} of type {type(value).__name__}"
-            raise DatasetError(
-                f"{where} has {found}, expected robosuite.make's arguments ({', '.join(ROBOMIMIC_ENV_ARGS)})"
-            )
+            kinds = kind if isinstance(kind, tuple) else (kind,)
+            expected = " or ".join(dict.fromkeys(names[t] for t in kinds if t in names))
+            raise DatasetError(f"{where} has {found}, expected {key} to be {expected} (robosuite.make's arguments)")
     return env_args
 
 
@@ -702,7 +705,7 @@ def load_minari(dataset_id: str, reward: str = "sparse") -> OfflineDataset:
     widths, row = {}, 0  # "observations" / "actions" -> the width of the first episode's
     for episode in ds.iterate_episodes():
         where = f"{dataset_id}: episode {episode.id}"
-        if not isinstance(episode.observations, np.ndarray) or episode.observations.ndim != 2:
+        if not isinstance(episode.observations, np.ndarray):
             raise DatasetError(
                 f"{dataset_id}: observations are not flat vectors (a dict or image space); not supported"
             )
