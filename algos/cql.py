@@ -6,19 +6,9 @@ tanh-Gaussian actor, twin Q networks with target copies, automatic entropy tunin
 penalty min_q_weight * (log-sum-exp of Q over sampled actions - Q of the data's action).
 """
 
-import csv
 import dataclasses
-import json
 import math
-import os
-import pickle
-import platform
-import re
-import signal
-import sys
-import time
-from dataclasses import asdict, dataclass, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 from typing import Literal, Optional
 
 import numpy as np
@@ -26,7 +16,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from tqdm import tqdm
 
 import common
 
@@ -362,15 +351,6 @@ def evaluate(actor, envs, data, num_episodes, seed, device):
     return np.concatenate(returns), np.concatenate(scores)
 
 
-def actor_of(policy: dict) -> Actor:
-    """The actor a policy file holds (`save_policy`): rebuilt from its sizes, then its weights and buffers loaded."""
-    obs_dim, act_dim, config = policy["obs_dim"], policy["act_dim"], policy["config"]
-    placeholders = np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim)  # buffers, loaded below
-    actor = Actor(obs_dim, act_dim, config["actor_hidden_dims"], *placeholders)
-    actor.load_state_dict(policy["actor"])
-    return actor
-
-
 def bootstrap_stops(data):
     """(N,) bool: the rows whose Q target does not bootstrap, terminals on a trajectory's last step.
     A timeout is not one: its next state is still bootstrapped. Neither is a terminal flag inside a
@@ -383,9 +363,8 @@ def bootstrap_stops(data):
 
 def main(args: Args):
     device = start(args)  # the bookkeeping block at the end of this file: --deterministic, --device, the seeds
-    if args.evaluate is not None:
-        play = lambda actor, envs, data, n, seed, config: (*evaluate(actor, envs, data, n, seed, device), {})  # noqa: E731
-        return evaluate_policy_file(args, device, actor_of, play)
+    if args.evaluate is not None:  # train nothing: play a policy file
+        return evaluate_policy_file(args, device, actor_of, evaluate_policy)
     args = replace(args, dataset=args.dataset or "hopper-medium-replay")  # config.json records the one trained on
 
     # Data: sparse-reward transitions (common.py) -> normalized tensors on the device
@@ -433,22 +412,34 @@ def main(args: Args):
 
     # Training loop
     for epoch in range(first_epoch, args.epochs + 1):
-        t0 = time.perf_counter()
         stats = torch.empty(args.steps_per_epoch, len(STATS), device=device)
         for step in range(args.steps_per_epoch):
             idx = torch.randint(len(observations), (args.batch_size,), device=device, generator=generator)
             batch = observations[idx], actions[idx], rewards[idx], next_observations[idx], dones[idx]
             stats[step] = agent.update(*batch, generator)
         losses = dict(zip(STATS, stats.unbind(1)))
-        run.log_train(epoch, time.perf_counter() - t0, losses, shown=("qf1_loss", "cql_diff1", "alpha"))
+        run.log_train(epoch, losses, shown=("qf1_loss", "cql_diff1", "alpha"))
 
         if epoch % args.eval_every == 0 or epoch == args.epochs:
             episodes = args.final_eval_episodes if epoch == args.epochs else args.eval_episodes
-            t0 = time.perf_counter()
             returns, scores = evaluate(agent.actor, envs, data, episodes, run.eval_seed, device)
-            run.log_eval(epoch, episodes, time.perf_counter() - t0, returns, scores)
+            run.log_eval(epoch, episodes, returns, scores)
         run.save_checkpoint(epoch)
     return run.finish({"actor_params": actor_params})
+
+
+def actor_of(policy: dict) -> Actor:
+    """The actor a policy file holds (`save_policy`): rebuilt from its sizes, then its weights and buffers loaded."""
+    obs_dim, act_dim, config = policy["obs_dim"], policy["act_dim"], policy["config"]
+    placeholders = np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim)  # buffers, loaded below
+    actor = Actor(obs_dim, act_dim, config["actor_hidden_dims"], *placeholders)
+    actor.load_state_dict(policy["actor"])
+    return actor
+
+
+def evaluate_policy(actor, envs, data, episodes, seed, config, args, device):
+    """--evaluate's evaluation (`evaluate_policy_file`): the training evaluations' returns and scores, nothing more."""
+    return (*evaluate(actor, envs, data, episodes, seed, device), {})
 
 
 # =====================================================================================================================
@@ -456,6 +447,21 @@ def main(args: Args):
 # The run folder and resume, policy files and --evaluate, devices, stop signals. Nothing here depends on the
 # algorithm: what does (its networks, how a policy file rebuilds one, how it is evaluated) is passed in.
 # =====================================================================================================================
+
+
+import csv
+import json
+import os
+import pickle
+import platform
+import re
+import signal
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from tqdm import tqdm
 
 
 def start(args) -> torch.device:
@@ -472,7 +478,7 @@ def start(args) -> torch.device:
     return device
 
 
-def resolve_device(name: Optional[str]) -> torch.device:
+def resolve_device(name: str | None) -> torch.device:
     """The device of --device (None: cuda if torch sees a GPU, else cpu), checked before anything loads or is
     written: a device this machine's torch cannot use is one error line saying what torch sees."""
     if name is None:
@@ -497,7 +503,7 @@ def resolve_device(name: Optional[str]) -> torch.device:
     return device
 
 
-def resume_device(name: Optional[str], checkpoint: dict, path: Path) -> torch.device:
+def resume_device(name: str | None, checkpoint: dict, path: Path) -> torch.device:
     """The device a resumed run continues on: the type it began on. Another type would need its random
     generator's state converted (CPU mt19937 vs CUDA Philox), and the run would no longer equal an
     uninterrupted one, so it is refused."""
@@ -590,7 +596,7 @@ FRESH_SEED_OFFSET = 5_000
 def evaluate_policy_file(args, device: torch.device, rebuild, play) -> dict:
     """--evaluate: play a policy file's network as the training evaluations do, for --eval-episodes episodes from
     --eval-seed on, and write their returns and scores to evaluate_<policy>_<seed>.json beside it.
-    `play(net, envs, data, episodes, seed, config)` gives (returns, scores, more entries of that file)."""
+    `play(net, envs, data, episodes, seed, config, args, device)` gives (returns, scores, more entries of the file)."""
     if args.resume:
         sys.exit("error: --evaluate plays a saved policy and --resume continues a training run: pass one of them")
     path = Path(args.evaluate)
@@ -614,7 +620,7 @@ def evaluate_policy_file(args, device: torch.device, rebuild, play) -> dict:
         sys.exit(f"error: over {FRESH_SEED_OFFSET} episodes reach the next seed's training seeds: pass --eval-seed")
 
     envs = data.make_envs(min(args.eval_envs, args.eval_episodes), args.eval_workers, args.capture_video)
-    returns, scores, more = play(net, envs, data, args.eval_episodes, seed, config)
+    returns, scores, more = play(net, envs, data, args.eval_episodes, seed, config, args, device)
     name = f"evaluate_{path.stem}_{seed}"
     if args.capture_video:
         envs.save_video(path.parent / "videos" / f"{name}.mp4")
@@ -712,24 +718,31 @@ class Run:
                 dir=self.dir,
             )
             self.wandb, self.wandb_id = wandb, wandb.run.id  # the id is kept: a resumed run logs to the same wandb run
-        self.started, self.wall_before = time.perf_counter(), self.clock["wall_s"]
         steps = self.args.steps_per_epoch
         self.bar = tqdm(
             total=self.args.epochs * steps, initial=self.epoch * steps, desc=f"{self.algo} {self.data.name}"
         )
+        self.started = self.mark = time.perf_counter()
+        self.wall_before = self.clock["wall_s"]
         return self.epoch + 1
 
     def wall_s(self) -> float:  # seconds of training and evaluation, summed over resumed sessions
         return self.wall_before + time.perf_counter() - self.started
 
-    def log_train(self, epoch: int, seconds: float, losses: dict, charts: dict = {}, shown=None) -> None:
-        """After an epoch's `seconds` of training: stop if a loss (`losses`: name -> (steps_per_epoch,) tensor) is not
-        finite; the progress bar (`shown` losses, default all) and wandb (all losses, and `charts`)."""
+    def lap(self) -> float:
+        """Seconds since the previous call into the run: the training or evaluation that main did in between."""
+        previous, self.mark = self.mark, time.perf_counter()
+        return self.mark - previous
+
+    def log_train(self, epoch: int, losses: dict, charts: dict | None = None, shown=None) -> None:
+        """After an epoch's training: stop if a loss (`losses`: name -> (steps_per_epoch,) tensor) is not finite;
+        the progress bar (the `shown` losses, default all) and wandb (every loss, and `charts`)."""
         values = torch.stack(list(losses.values()), 1)  # (steps_per_epoch, losses)
-        bad = torch.nonzero(~torch.isfinite(values).all(1))
+        bad = torch.nonzero(~torch.isfinite(values))
         if len(bad):  # checked once per epoch so the GPU is not synchronized every step
-            bad_step = (epoch - 1) * self.args.steps_per_epoch + int(bad[0, 0]) + 1
-            name, value = next((n, v) for n, v in zip(losses, values[bad[0, 0]].tolist()) if not math.isfinite(v))
+            step, column = bad[0].tolist()
+            bad_step = (epoch - 1) * self.args.steps_per_epoch + step + 1
+            name, value = list(losses)[column], values[step, column].item()
             named = f" ({name})" if len(losses) > 1 else ""
             kept = (
                 f"the last good checkpoint is {self.checkpoint_path}"
@@ -737,7 +750,7 @@ class Run:
                 else "no checkpoint was written yet"
             )
             sys.exit(f"error: the loss became {value}{named} at gradient step {bad_step}; {kept}")
-        self.clock["train_s"] += seconds
+        self.clock["train_s"] += self.lap()  # after the check: on a GPU, the epoch's steps have run by then
         means = dict(zip(losses, values.mean(0).tolist()))
         self.bar.update(self.args.steps_per_epoch)
         self.bar.set_postfix({name: f"{means[name]:.4g}" for name in shown or means})
@@ -745,19 +758,18 @@ class Run:
             self.wandb.log(
                 {
                     **{f"losses/{name}": value for name, value in means.items()},
-                    **charts,
+                    **(charts or {}),
                     "charts/grad_steps_per_s": epoch * self.args.steps_per_epoch / self.clock["train_s"],
                 },
                 step=epoch * self.args.steps_per_epoch,
             )
 
-    def log_eval(self, epoch: int, episodes: int, seconds: float, returns, scores, columns: dict = {}) -> None:
-        """After an evaluation of `seconds`: its video, its row of evals.csv (with `columns` after the usual ones),
-        wandb, the log line, and policy_best.pt if it has the best score so far (the summary's best_score)."""
-        t0 = time.perf_counter()
-        step = epoch * self.args.steps_per_epoch
+    def log_eval(self, epoch: int, episodes: int, returns, scores, columns: dict | None = None) -> None:
+        """After an evaluation: its video, its row of evals.csv (with `columns` after the usual ones), wandb, the
+        log line, and policy_best.pt if it has the best score so far (the summary's best_score)."""
+        step, columns = epoch * self.args.steps_per_epoch, columns or {}
         video = self.envs.save_video(self.dir / "videos" / f"{step}.mp4") if self.args.capture_video else None
-        self.clock["eval_s"] += seconds + time.perf_counter() - t0
+        self.clock["eval_s"] += self.lap()
         row = {
             "epoch": epoch,
             "step": step,
@@ -806,8 +818,9 @@ class Run:
             "wandb_id": self.wandb_id,
         }
         save_atomic(self.checkpoint_path, lambda p: torch.save(ckpt, p))
+        self.lap()  # the checkpoint's time is neither training nor evaluation
 
-    def finish(self, summary: dict = {}) -> dict:
+    def finish(self, summary: dict | None = None) -> dict:
         """After the last epoch: policy_final.pt, and summary.json (the usual entries, then `summary`'s)."""
         self.bar.close()
         self.envs.close()
@@ -827,7 +840,7 @@ class Run:
             "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(self.clock["train_s"], 1e-9),
             "num_trajectories": self.data.num_trajectories,
             "num_transitions": len(self.data.observations),
-            **summary,
+            **(summary or {}),
             **{f"final_{k}": last[k] for k in last if k not in EVAL_COLUMNS},
         }
         save_atomic(self.dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))

@@ -6,18 +6,7 @@ return is in the top `top_percent`% of final returns (FBC's filter, `diff algos/
 """
 
 import contextlib
-import csv
-import json
-import math
-import os
-import pickle
-import platform
-import re
-import signal
-import sys
-import time
-from dataclasses import asdict, dataclass, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 from typing import Annotated, Literal, Optional
 
 import numpy as np
@@ -26,7 +15,6 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 from torch.nn.attention import SDPBackend, sdpa_kernel
-from tqdm import tqdm
 
 import common
 
@@ -376,36 +364,10 @@ def evaluate_targets(model, envs, data, episodes, seed, targets, config, device)
     return [evaluate(model, envs, data, episodes, seed, t, rtg_scale, K, device, precision) for t in targets]
 
 
-def model_of(policy: dict) -> DecisionTransformer:
-    """The model a policy file holds (`save_policy`): rebuilt from its sizes, then its weights and buffers loaded."""
-    obs_dim, act_dim, c = policy["obs_dim"], policy["act_dim"], policy["config"]
-    placeholders = np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim)  # buffers, loaded below
-    sizes = c["embed_dim"], c["num_layers"], c["num_heads"], c["dropout"], c["max_ep_len"], c["last_timestep"]
-    model = DecisionTransformer(obs_dim, act_dim, *sizes, *placeholders, c["condition_on_return"])
-    model.load_state_dict(policy["model"])
-    return model
-
-
 def main(args: Args):
     device = start(args)  # the bookkeeping block at the end of this file: --deterministic, --device, the seeds
-    if args.evaluate is not None:
-
-        def play(model, envs, data, n, seed, config):  # each --target-return (default: the run's), the first on top
-            targets = list(args.target_return or config["target_return"])
-            results = evaluate_targets(model, envs, data, n, seed, targets, config, device)
-            per_target = [
-                {
-                    "target_return": t,
-                    "returns": r.tolist(),
-                    "scores": s.tolist(),
-                    "mean": float(s.mean()),
-                    "std": float(s.std()),
-                }
-                for t, (r, s) in zip(targets, results)
-            ]
-            return (*results[0], {"target_return": targets[0], "per_target": per_target})
-
-        return evaluate_policy_file(args, device, model_of, play)
+    if args.evaluate is not None:  # train nothing: play a policy file
+        return evaluate_policy_file(args, device, model_of, evaluate_policy)
     args = replace(args, dataset=args.dataset or "hopper-medium-replay")  # config.json records the one trained on
     if args.context_len is not None and args.context_len < 1:
         raise common.DatasetError(f"--context-len must be at least 1, got {args.context_len}")
@@ -469,7 +431,6 @@ def main(args: Args):
 
     # Training loop
     for epoch in range(first_epoch, args.epochs + 1):
-        t0 = time.perf_counter()
         losses = torch.empty(args.steps_per_epoch, device=device)
         for step in range(args.steps_per_epoch):
             rows, mask = sample_windows(traj_end, K, args.batch_size, generator)  # (B, K) each
@@ -484,14 +445,12 @@ def main(args: Args):
             losses[step] = loss.detach()
         run.log_train(
             epoch,
-            time.perf_counter() - t0,
             {"action_loss": losses},
             {"charts/learning_rate": scheduler.get_last_lr()[0]},
         )
 
         if epoch % args.eval_every == 0 or epoch == args.epochs:
             episodes = args.final_eval_episodes if epoch == args.epochs else args.eval_episodes
-            t0 = time.perf_counter()
             results = evaluate_targets(model, envs, data, episodes, run.eval_seed, targets, run.config, device)
             columns = {  # with several targets, each one's numbers too (the first's are the row's own)
                 f"{key}@{target:g}": float(values.mean())
@@ -499,9 +458,37 @@ def main(args: Args):
                 if len(targets) > 1
                 for key, values in (("return_mean", returns), ("score", scores))
             }
-            run.log_eval(epoch, episodes, time.perf_counter() - t0, *results[0], columns)
+            run.log_eval(epoch, episodes, *results[0], columns)
         run.save_checkpoint(epoch)
     return run.finish({"precision": args.precision, "context_len": K, "target_return": targets})
+
+
+def model_of(policy: dict) -> DecisionTransformer:
+    """The model a policy file holds (`save_policy`): rebuilt from its sizes, then its weights and buffers loaded."""
+    obs_dim, act_dim, c = policy["obs_dim"], policy["act_dim"], policy["config"]
+    placeholders = np.zeros(obs_dim), np.ones(obs_dim), -np.ones(act_dim), np.ones(act_dim)  # buffers, loaded below
+    sizes = c["embed_dim"], c["num_layers"], c["num_heads"], c["dropout"], c["max_ep_len"], c["last_timestep"]
+    model = DecisionTransformer(obs_dim, act_dim, *sizes, *placeholders, c["condition_on_return"])
+    model.load_state_dict(policy["model"])
+    return model
+
+
+def evaluate_policy(model, envs, data, episodes, seed, config, args, device):
+    """--evaluate's evaluation (`evaluate_policy_file`): each --target-return (default: the run's), the first's
+    returns and scores on top of the file and every target's in its per_target list."""
+    targets = list(args.target_return or config["target_return"])
+    results = evaluate_targets(model, envs, data, episodes, seed, targets, config, device)
+    per_target = [
+        {
+            "target_return": t,
+            "returns": r.tolist(),
+            "scores": s.tolist(),
+            "mean": float(s.mean()),
+            "std": float(s.std()),
+        }
+        for t, (r, s) in zip(targets, results)
+    ]
+    return (*results[0], {"target_return": targets[0], "per_target": per_target})
 
 
 # =====================================================================================================================
@@ -509,6 +496,21 @@ def main(args: Args):
 # The run folder and resume, policy files and --evaluate, devices, stop signals. Nothing here depends on the
 # algorithm: what does (its networks, how a policy file rebuilds one, how it is evaluated) is passed in.
 # =====================================================================================================================
+
+
+import csv
+import json
+import os
+import pickle
+import platform
+import re
+import signal
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from tqdm import tqdm
 
 
 def start(args) -> torch.device:
@@ -525,7 +527,7 @@ def start(args) -> torch.device:
     return device
 
 
-def resolve_device(name: Optional[str]) -> torch.device:
+def resolve_device(name: str | None) -> torch.device:
     """The device of --device (None: cuda if torch sees a GPU, else cpu), checked before anything loads or is
     written: a device this machine's torch cannot use is one error line saying what torch sees."""
     if name is None:
@@ -550,7 +552,7 @@ def resolve_device(name: Optional[str]) -> torch.device:
     return device
 
 
-def resume_device(name: Optional[str], checkpoint: dict, path: Path) -> torch.device:
+def resume_device(name: str | None, checkpoint: dict, path: Path) -> torch.device:
     """The device a resumed run continues on: the type it began on. Another type would need its random
     generator's state converted (CPU mt19937 vs CUDA Philox), and the run would no longer equal an
     uninterrupted one, so it is refused."""
@@ -643,7 +645,7 @@ FRESH_SEED_OFFSET = 5_000
 def evaluate_policy_file(args, device: torch.device, rebuild, play) -> dict:
     """--evaluate: play a policy file's network as the training evaluations do, for --eval-episodes episodes from
     --eval-seed on, and write their returns and scores to evaluate_<policy>_<seed>.json beside it.
-    `play(net, envs, data, episodes, seed, config)` gives (returns, scores, more entries of that file)."""
+    `play(net, envs, data, episodes, seed, config, args, device)` gives (returns, scores, more entries of the file)."""
     if args.resume:
         sys.exit("error: --evaluate plays a saved policy and --resume continues a training run: pass one of them")
     path = Path(args.evaluate)
@@ -667,7 +669,7 @@ def evaluate_policy_file(args, device: torch.device, rebuild, play) -> dict:
         sys.exit(f"error: over {FRESH_SEED_OFFSET} episodes reach the next seed's training seeds: pass --eval-seed")
 
     envs = data.make_envs(min(args.eval_envs, args.eval_episodes), args.eval_workers, args.capture_video)
-    returns, scores, more = play(net, envs, data, args.eval_episodes, seed, config)
+    returns, scores, more = play(net, envs, data, args.eval_episodes, seed, config, args, device)
     name = f"evaluate_{path.stem}_{seed}"
     if args.capture_video:
         envs.save_video(path.parent / "videos" / f"{name}.mp4")
@@ -765,24 +767,31 @@ class Run:
                 dir=self.dir,
             )
             self.wandb, self.wandb_id = wandb, wandb.run.id  # the id is kept: a resumed run logs to the same wandb run
-        self.started, self.wall_before = time.perf_counter(), self.clock["wall_s"]
         steps = self.args.steps_per_epoch
         self.bar = tqdm(
             total=self.args.epochs * steps, initial=self.epoch * steps, desc=f"{self.algo} {self.data.name}"
         )
+        self.started = self.mark = time.perf_counter()
+        self.wall_before = self.clock["wall_s"]
         return self.epoch + 1
 
     def wall_s(self) -> float:  # seconds of training and evaluation, summed over resumed sessions
         return self.wall_before + time.perf_counter() - self.started
 
-    def log_train(self, epoch: int, seconds: float, losses: dict, charts: dict = {}, shown=None) -> None:
-        """After an epoch's `seconds` of training: stop if a loss (`losses`: name -> (steps_per_epoch,) tensor) is not
-        finite; the progress bar (`shown` losses, default all) and wandb (all losses, and `charts`)."""
+    def lap(self) -> float:
+        """Seconds since the previous call into the run: the training or evaluation that main did in between."""
+        previous, self.mark = self.mark, time.perf_counter()
+        return self.mark - previous
+
+    def log_train(self, epoch: int, losses: dict, charts: dict | None = None, shown=None) -> None:
+        """After an epoch's training: stop if a loss (`losses`: name -> (steps_per_epoch,) tensor) is not finite;
+        the progress bar (the `shown` losses, default all) and wandb (every loss, and `charts`)."""
         values = torch.stack(list(losses.values()), 1)  # (steps_per_epoch, losses)
-        bad = torch.nonzero(~torch.isfinite(values).all(1))
+        bad = torch.nonzero(~torch.isfinite(values))
         if len(bad):  # checked once per epoch so the GPU is not synchronized every step
-            bad_step = (epoch - 1) * self.args.steps_per_epoch + int(bad[0, 0]) + 1
-            name, value = next((n, v) for n, v in zip(losses, values[bad[0, 0]].tolist()) if not math.isfinite(v))
+            step, column = bad[0].tolist()
+            bad_step = (epoch - 1) * self.args.steps_per_epoch + step + 1
+            name, value = list(losses)[column], values[step, column].item()
             named = f" ({name})" if len(losses) > 1 else ""
             kept = (
                 f"the last good checkpoint is {self.checkpoint_path}"
@@ -790,7 +799,7 @@ class Run:
                 else "no checkpoint was written yet"
             )
             sys.exit(f"error: the loss became {value}{named} at gradient step {bad_step}; {kept}")
-        self.clock["train_s"] += seconds
+        self.clock["train_s"] += self.lap()  # after the check: on a GPU, the epoch's steps have run by then
         means = dict(zip(losses, values.mean(0).tolist()))
         self.bar.update(self.args.steps_per_epoch)
         self.bar.set_postfix({name: f"{means[name]:.4g}" for name in shown or means})
@@ -798,19 +807,18 @@ class Run:
             self.wandb.log(
                 {
                     **{f"losses/{name}": value for name, value in means.items()},
-                    **charts,
+                    **(charts or {}),
                     "charts/grad_steps_per_s": epoch * self.args.steps_per_epoch / self.clock["train_s"],
                 },
                 step=epoch * self.args.steps_per_epoch,
             )
 
-    def log_eval(self, epoch: int, episodes: int, seconds: float, returns, scores, columns: dict = {}) -> None:
-        """After an evaluation of `seconds`: its video, its row of evals.csv (with `columns` after the usual ones),
-        wandb, the log line, and policy_best.pt if it has the best score so far (the summary's best_score)."""
-        t0 = time.perf_counter()
-        step = epoch * self.args.steps_per_epoch
+    def log_eval(self, epoch: int, episodes: int, returns, scores, columns: dict | None = None) -> None:
+        """After an evaluation: its video, its row of evals.csv (with `columns` after the usual ones), wandb, the
+        log line, and policy_best.pt if it has the best score so far (the summary's best_score)."""
+        step, columns = epoch * self.args.steps_per_epoch, columns or {}
         video = self.envs.save_video(self.dir / "videos" / f"{step}.mp4") if self.args.capture_video else None
-        self.clock["eval_s"] += seconds + time.perf_counter() - t0
+        self.clock["eval_s"] += self.lap()
         row = {
             "epoch": epoch,
             "step": step,
@@ -859,8 +867,9 @@ class Run:
             "wandb_id": self.wandb_id,
         }
         save_atomic(self.checkpoint_path, lambda p: torch.save(ckpt, p))
+        self.lap()  # the checkpoint's time is neither training nor evaluation
 
-    def finish(self, summary: dict = {}) -> dict:
+    def finish(self, summary: dict | None = None) -> dict:
         """After the last epoch: policy_final.pt, and summary.json (the usual entries, then `summary`'s)."""
         self.bar.close()
         self.envs.close()
@@ -880,7 +889,7 @@ class Run:
             "grad_steps_per_s": args.epochs * args.steps_per_epoch / max(self.clock["train_s"], 1e-9),
             "num_trajectories": self.data.num_trajectories,
             "num_transitions": len(self.data.observations),
-            **summary,
+            **(summary or {}),
             **{f"final_{k}": last[k] for k in last if k not in EVAL_COLUMNS},
         }
         save_atomic(self.dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
