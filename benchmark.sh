@@ -18,12 +18,17 @@
 #                                profiles 2) (slurm: the array's cap on tasks at once; default: no cap)
 #   LAUNCHER  --launcher L       local (this machine) or slurm (one sbatch array task per run)
 #   GPUS      --gpus "0 1 ..."   local: GPU ids to spread the runs over, each run pinned to one
-#                                (CUDA_VISIBLE_DEVICES; an index also MUJOCO_EGL_DEVICE_ID, for videos); default:
-#                                those of CUDA_VISIBLE_DEVICES if set, else those nvidia-smi -L lists
+#                                (CUDA_VISIBLE_DEVICES, numbered as nvidia-smi does: CUDA_DEVICE_ORDER=PCI_BUS_ID)
+#                                and told --device cuda unless a --device follows --; with -- --device cpu
+#                                none; default: those of CUDA_VISIBLE_DEVICES if set, else those nvidia-smi -L lists
 #   RUNS_PER_GPU                 local: runs sharing one GPU at once, for JOBS' default (default: 1)
 #   SBATCH_ARGS --sbatch-args "" slurm: sbatch options for every task and the report job, after the
 #                                defaults below (so they win): partition, --gres=gpu:1, --account, ...
-#                                (the report job drops the GPU ones: report.py never touches a GPU)
+#                                (the report job drops the GPU ones and --tres-per-*: report.py never touches
+#                                a GPU); a GPU request there (--gres=gpu.., --gpus*, -G, --tres-per-*=gres/gpu..)
+#                                tells the runs --device cuda unless a --device follows --
+#   REPORT_SBATCH_ARGS --report-sbatch-args "" slurm: the report job's sbatch options, in place of SBATCH_ARGS'
+#                                (a CPU partition where the GPU partition refuses jobs that ask for no GPU)
 #   RUNS      --runs DIR         root of the run folders               (default: runs; the quick profiles:
 #                                runs-quick; cost: runs-cost, so budgets never share a run folder)
 #   RESULTS   --results DIR      where report.py writes tables/curves  (default: results, results-quick,
@@ -158,6 +163,7 @@ while [ $# -gt 0 ]; do
         --launcher)  [ $# -ge 2 ] || die "$1 needs a value"; LAUNCHER="$2"; shift 2 ;;
         --gpus)      [ $# -ge 2 ] || die "$1 needs a value"; GPUS="$2"; shift 2 ;;
         --sbatch-args) [ $# -ge 2 ] || die "$1 needs a value"; SBATCH_ARGS="$2"; shift 2 ;;
+        --report-sbatch-args) [ $# -ge 2 ] || die "$1 needs a value"; REPORT_SBATCH_ARGS="$2"; shift 2 ;;
         --quick)     PROFILE=quick; shift ;;
         --reevaluate-best) REEVALUATE_BEST=1; shift ;;
         --dry-run)   DRY_RUN=1; shift ;;
@@ -202,10 +208,14 @@ REEVALUATE_BEST="${REEVALUATE_BEST:-0}"
 [ "$REEVALUATE_BEST" = 1 ] && [ "$LAUNCHER" = slurm ] && die "--reevaluate-best runs on this machine: leave --launcher slurm out"
 RUNS_PER_GPU="${RUNS_PER_GPU:-1}"
 [[ "$RUNS_PER_GPU" =~ ^[1-9][0-9]*$ ]] || die "RUNS_PER_GPU must be a positive integer, got '$RUNS_PER_GPU'"
-ON_CPU=0  # the runs are told --device cpu: no GPU to spread them over
+DEVICE=""  # the --device after -- (the last one, which the scripts keep), if any
 for i in ${EXTRA[@]+"${!EXTRA[@]}"}; do
-    [ "${EXTRA[$i]}" = --device=cpu ] || { [ "${EXTRA[$i]}" = --device ] && [ "${EXTRA[$((i + 1))]:-}" = cpu ]; } && ON_CPU=1
+    case "${EXTRA[$i]}" in
+        --device=*) DEVICE="${EXTRA[$i]#--device=}" ;;
+        --device)   DEVICE="${EXTRA[$((i + 1))]:-}" ;;
+    esac
 done
+ON_CPU=0; [ "$DEVICE" = cpu ] && ON_CPU=1  # the runs are told --device cpu: no GPU is given to them
 
 visible_gpus() {  # the GPU ids the runs may use: CUDA_VISIBLE_DEVICES's when it is set (even empty), else nvidia-smi's
     if [ -n "${CUDA_VISIBLE_DEVICES+set}" ]; then
@@ -216,7 +226,7 @@ visible_gpus() {  # the GPU ids the runs may use: CUDA_VISIBLE_DEVICES's when it
 }
 
 declare -a GPU_LIST=()
-if [ "$LAUNCHER" = local ]; then
+if [ "$LAUNCHER" = local ] && [ "$ON_CPU" = 0 ]; then  # a CPU run gets no GPU, GPUS set or not
     read -r -a visible <<< "$(visible_gpus)"
     if [ -n "${GPUS:-}" ]; then
         read -r -a GPU_LIST <<< "$GPUS"
@@ -227,9 +237,31 @@ if [ "$LAUNCHER" = local ]; then
                     || die "GPUS names GPU $gpu, which $source does not list (${visible[*]:-none})"
             done
         fi
-    elif [ "$ON_CPU" = 0 ]; then
+    else
         GPU_LIST=(${visible[@]+"${visible[@]}"})
     fi
+fi
+
+gpu_requested() {  # SBATCH_ARGS asks SLURM for a GPU: --gres=gpu.., --gpus*, -G, --tres-per-*=gres/gpu..
+    local -a words=()
+    local i next
+    read -r -a words <<< "${SBATCH_ARGS:-}"
+    for i in ${words[@]+"${!words[@]}"}; do
+        next="${words[$((i + 1))]:-}"
+        case "${words[$i]}" in
+            --gres=*gpu*|--gpus=*|--gpus-per-*=*|-G?*|--tres-per-*=*gpu*|--gpus|--gpus-per-*|-G) return 0 ;;
+            --gres|--tres-per-*) [[ "$next" == *gpu* ]] && return 0 ;;
+        esac
+    done
+    return 1
+}
+if [ ${#GPU_LIST[@]} -gt 0 ] && [[ "$DEVICE" =~ ^cuda:[1-9] ]]; then
+    die "--device $DEVICE after --: each run is pinned to one GPU, which it sees as cuda:0; choose the GPUs with GPUS (--gpus) and give --device cuda or none"
+fi
+# Runs given GPUs (listed here, or asked of SLURM) are told --device cuda unless -- names a device: a GPU that
+# torch cannot use then fails at once, in one line, instead of a run training on its share of the cores for hours
+if [ -z "$DEVICE" ] && { [ ${#GPU_LIST[@]} -gt 0 ] || { [ "$LAUNCHER" = slurm ] && gpu_requested; }; }; then
+    EXTRA+=(--device cuda)
 fi
 
 case "$LAUNCHER" in
@@ -298,6 +330,7 @@ for d in "${DATASET_LIST[@]}"; do
 done
 
 export PYTHONUNBUFFERED="${PYTHONUNBUFFERED:-1}"  # logs are live, and complete when a run is killed
+export CUDA_DEVICE_ORDER=PCI_BUS_ID  # CUDA numbers the GPUs as nvidia-smi does (its default: fastest first)
 
 run_in_dir() {  # dir command: run it with its output appended to dir/log.txt, and --resume when dir holds a
                 # checkpoint; a TERM or USR1 to this shell is passed on to the script; returns its status
@@ -330,13 +363,16 @@ for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has
                 run_dir="$RUNS/${algo}__${name}__s${seed}"
                 [ "$setting" = - ] || run_dir="$RUNS/${algo}__${name}__${setting}__s${seed}"
                 if [ "$REEVALUATE_BEST" = 1 ]; then
+                    looked=$((looked + 1)) && [ "$looked" = 1 ] && first_dir="$run_dir"
                     if [ ! -f "$run_dir/summary.json" ]; then
                         echo "# skip $run_dir (not finished: no summary.json)"
+                        unfinished=$((unfinished + 1))
                     elif [ ! -f "$run_dir/policy_best.pt" ]; then
                         echo "# skip $run_dir (no policy_best.pt: a run from before policy files)"
                         NO_POLICY+=("$run_dir")
                     elif grep -qs '^  "episodes": 100,$' "$run_dir"/evaluate_policy_best_*.json; then
                         echo "# skip $run_dir (re-evaluated already: $(grep -ls '^  "episodes": 100,$' "$run_dir"/evaluate_policy_best_*.json | head -n 1))"
+                        reevaluated=$((reevaluated + 1))
                     else
                         cmd=("$PYTHON" "$HERE/algos/$algo.py" --evaluate "$run_dir/policy_best.pt" --eval-episodes 100)
                         cmd+=(${EXTRA[@]+"${EXTRA[@]}"})
@@ -363,16 +399,33 @@ for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has
             done <<< "$(settings "$SWEEP" "$name")"
         done
     done
-                    looked=$((looked + 1)) && [ "$looked" = 1 ] && first_dir="$run_dir"
 done
+reevaluate_line() {  # what --reevaluate-best found, did ($1) and skipped, and why, in one line
+    echo "re-evaluate best: $looked runs looked for in $RUNS, $((looked - unfinished)) of them finished; $1;" \
+        "$skipped skipped ($unfinished not finished, $reevaluated re-evaluated on 100 episodes already," \
+        "${#NO_POLICY[@]} without policy_best.pt)"
+}
+if [ "$REEVALUATE_BEST" = 1 ] && [ "$looked" = "$unfinished" ]; then
+    where="$RUNS"; [ -d "$RUNS" ] || where+=" (no such folder)"
+    die "--reevaluate-best found no finished run in $where: none of the $looked run folders it looked for" \
+        "($first_dir, ... from ALGOS=\"${ALGO_LIST[*]}\", DATASETS=\"${DATASET_LIST[*]}\", SEEDS=\"${SEED_LIST[*]}\")" \
+        "holds a summary.json; give the sweep's own RUNS, ALGOS and DATASETS (a file's runs are named by its stem)"
+fi
 
-                        unfinished=$((unfinished + 1))
 squote() { printf "'%s'" "${1//\'/\'\\\'\'}"; }  # one word, quoted for bash
+
+record_seeds() {  # $RUNS/seeds.txt: the seeds swept into $RUNS, this sweep's and earlier ones'; report.py's
+                  # --expected-seeds defaults to their count, so its report equals the sweep's own
+    local seeds
+    mkdir -p "$RUNS"
+    seeds="$(cat "$RUNS/seeds.txt" 2> /dev/null) ${SEED_LIST[*]}"
+    printf '%s\n' $seeds | grep -xE '[0-9]+' | sort -n -u | paste -s -d ' ' > "$RUNS/seeds.txt.tmp" \
+        && mv "$RUNS/seeds.txt.tmp" "$RUNS/seeds.txt"
+}
 
 slurm_script() {  # the sweep's batch script: task k runs RUN_CMDS[k] in RUN_DIRS[k]; `report` as $1 is the report job
     cat << EOF
 #!/usr/bin/env bash
-                        reevaluated=$((reevaluated + 1))
 # A sweep of benchmark.sh, $(date '+%F %T'): ${#RUN_DIRS[@]} runs. benchmark.sh --launcher slurm submits it as
 #   sbatch --array=0-$(( ${#RUN_DIRS[@]} - 1 ))[%JOBS] <this file>                  task k: run k below
 #   sbatch --dependency=afterany:<array job> <this file> report  the tables, and the runs that did not finish
@@ -400,29 +453,9 @@ if [ "\${1:-}" = report ]; then
     for dir in "\${RUN_DIRS[@]}"; do
         [ -f "\$dir/summary.json" ] && continue
         [ "\$unfinished" = 0 ] && echo "Runs that did not finish (the end of each log):"
-reevaluate_line() {  # what --reevaluate-best found, did ($1) and skipped, and why, in one line
-    echo "re-evaluate best: $looked runs looked for in $RUNS, $((looked - unfinished)) of them finished; $1;" \
-        "$skipped skipped ($unfinished not finished, $reevaluated re-evaluated on 100 episodes already," \
-        "${#NO_POLICY[@]} without policy_best.pt)"
-}
-if [ "$REEVALUATE_BEST" = 1 ] && [ "$looked" = "$unfinished" ]; then
-    where="$RUNS"; [ -d "$RUNS" ] || where+=" (no such folder)"
-    die "--reevaluate-best found no finished run in $where: none of the $looked run folders it looked for" \
-        "($first_dir, ... from ALGOS=\"${ALGO_LIST[*]}\", DATASETS=\"${DATASET_LIST[*]}\", SEEDS=\"${SEED_LIST[*]}\")" \
-        "holds a summary.json; give the sweep's own RUNS, ALGOS and DATASETS (a file's runs are named by its stem)"
-fi
         echo "  \$dir/log.txt"; tail -n 3 "\$dir/log.txt" 2> /dev/null | sed 's/^/      /'
         unfinished=\$((unfinished + 1))
     done
-record_seeds() {  # $RUNS/seeds.txt: the seeds swept into $RUNS, this sweep's and earlier ones'; report.py's
-                  # --expected-seeds defaults to their count, so its report equals the sweep's own
-    local seeds
-    mkdir -p "$RUNS"
-    seeds="$(cat "$RUNS/seeds.txt" 2> /dev/null) ${SEED_LIST[*]}"
-    printf '%s\n' $seeds | grep -xE '[0-9]+' | sort -n -u | paste -s -d ' ' > "$RUNS/seeds.txt.tmp" \
-        && mv "$RUNS/seeds.txt.tmp" "$RUNS/seeds.txt"
-}
-
     echo "sweep: \$(( \${#RUN_DIRS[@]} - unfinished )) of \${#RUN_DIRS[@]} runs finished"
     $(squote "$PYTHON") $(squote "$HERE/report.py") --runs $(squote "$RUNS") --out $(squote "$RESULTS") \\
         && echo "report: done"
@@ -464,11 +497,12 @@ submit_slurm() {  # the run list as one sbatch array, less the runs an earlier s
     for arg in ${sbatch_args[@]+"${sbatch_args[@]}"}; do  # the report job never touches a GPU: no GPU options
         [ "$skip_value" = 1 ] && { skip_value=0; continue; }
         case "$arg" in
-            --gres=*|--gpus=*|--gpus-per-*=*|--gpu-*=*|--mem-per-gpu=*|--cpus-per-gpu=*|-G?*) continue ;;
-            --gres|--gpus|--gpus-per-*|--gpu-*|--mem-per-gpu|--cpus-per-gpu|-G) skip_value=1; continue ;;
+            --gres=*|--gpus=*|--gpus-per-*=*|--gpu-*=*|--mem-per-gpu=*|--cpus-per-gpu=*|--tres-per-*=*|-G?*) continue ;;
+            --gres|--gpus|--gpus-per-*|--gpu-*|--mem-per-gpu|--cpus-per-gpu|--tres-per-*|-G) skip_value=1; continue ;;
         esac
         report_args+=("$arg")
     done
+    [ -n "${REPORT_SBATCH_ARGS+set}" ] && read -r -a report_args <<< "$REPORT_SBATCH_ARGS"  # in their place
     local -a report_opts=(--job-name=sparse-dt-vs-fbc-report --no-requeue --cpus-per-task=1 --mem=4G --time=01:00:00)
     if [ "$DRY_RUN" = 1 ]; then
         [ "$n" -gt 0 ] && slurm_script
@@ -481,6 +515,7 @@ submit_slurm() {  # the run list as one sbatch array, less the runs an earlier s
         return 0
     fi
     mkdir -p "$RUNS/slurm"
+    record_seeds
     script="$RUNS/slurm/sweep_$(date +%Y%m%d_%H%M%S)_$$.sbatch"
     slurm_script > "$script"
     jobid="$(sbatch --parsable --array="$array" --output="$RUNS/slurm/%A_%a.out" "${sbatch_args[@]}" "$script")" \
@@ -515,9 +550,7 @@ if [ "$DRY_RUN" = 1 ]; then
         where=""
         if [ ${#GPU_LIST[@]} -gt 0 ]; then
             gpu="${GPU_LIST[$(( (i % JOBS) % ${#GPU_LIST[@]} ))]}"
-    record_seeds
             where="CUDA_VISIBLE_DEVICES=$gpu "
-            [[ "$gpu" =~ ^[0-9]+$ ]] && where+="MUJOCO_EGL_DEVICE_ID=$gpu "
         fi
         [ -f "${RUN_DIRS[$i]}/checkpoint.pt" ] && [ "$REEVALUATE_BEST" = 0 ] && echo "$where${RUN_CMDS[$i]} --resume" || echo "$where${RUN_CMDS[$i]}"
     done
@@ -526,6 +559,8 @@ if [ "$DRY_RUN" = 1 ]; then
         || echo "# $total to run, $skipped $what; $then (profile $PROFILE, JOBS=$JOBS)"
     exit 0
 fi
+
+[ "$REEVALUATE_BEST" = 1 ] || record_seeds
 
 # Several runs at once: each on its own share of the cores (one BLAS/OpenMP pool each, and the cores that
 # its evaluation workers count), and, with several GPUs, on one GPU, round robin over the free ones
@@ -554,14 +589,11 @@ run_one() {  # index slot: run RUN_CMDS[index] on the slot's cores and GPU; its 
     fi
     if [ ${#GPU_LIST[@]} -gt 0 ]; then  # the slot's GPU, for computing and for rendering videos
         export CUDA_VISIBLE_DEVICES="${GPU_LIST[$((slot % ${#GPU_LIST[@]}))]}"
-        if [[ "$CUDA_VISIBLE_DEVICES" =~ ^[0-9]+$ ]]; then export MUJOCO_EGL_DEVICE_ID="$CUDA_VISIBLE_DEVICES"
-        else unset MUJOCO_EGL_DEVICE_ID; fi  # a UUID names no EGL device (docs/sweeps.md#gpus)
+        unset MUJOCO_EGL_DEVICE_ID  # EGL numbers the GPUs its own way: the script finds the one of its cuda:0
     fi
     run_in_dir "${RUN_DIRS[$i]}" "${RUN_CMDS[$i]}"
     rc=$?
     echo "$rc" > "$STATUS_DIR/$i"
-[ "$REEVALUATE_BEST" = 1 ] || record_seeds
-
     echo "[$(date '+%T')] done ($rc) ${RUN_DIRS[$i]}"
     return "$rc"
 }

@@ -369,7 +369,7 @@ class OfflineDataset:
         workers = min(num_envs, default_eval_workers(self.benchmark) if workers is None else workers)
         rows = self.observations[:: max(1, len(self.observations) // 500)]  # what the check reads, not the whole data
         make_env = functools.partial(
-            _make_batch_env, self.benchmark, self.env_id, self.env_args, rows, capture_video, act_dim=self.act_dim
+            _make_batch_env, self.benchmark, self.env_id, self.env_args, rows, self.act_dim, capture_video
         )
         if workers <= 0:
             return BatchedEnvs([make_env(i) for i in range(num_envs)])
@@ -791,9 +791,9 @@ def _make_batch_env(
     env_id: str,
     env_args: dict | None,
     observations: np.ndarray,
+    act_dim: int,
     capture_video: bool,
     index: int,
-    act_dim: int | None = None,
 ) -> gym.Env:
     """Env `index` of an evaluation batch: the first is checked against `observations` and `act_dim`, and records
     its episodes if `capture_video` (after one test frame, so a missing renderer fails before training)."""
@@ -825,18 +825,69 @@ def _make_batch_env(
     return EpisodeRecorder(env)
 
 
+EGL_CUDA_DEVICE_NV = 0x323A  # EGL_NV_device_cuda's attribute: the CUDA device an EGL device is
+
+
+def egl_cuda_devices() -> list[int | None]:
+    """EGL's devices, in EGL's order, each as the CUDA device it is: its EGL_CUDA_DEVICE_NV (NVIDIA's EGL), an
+    ordinal among the GPUs this process's CUDA sees, or None (Mesa's software device, a GPU outside
+    CUDA_VISIBLE_DEVICES, an EGL without the extension); [] where EGL cannot list its devices."""
+    if os.environ.setdefault("PYOPENGL_PLATFORM", "egl") != "egl":  # as MuJoCo's EGL backend sets it
+        return []
+    try:
+        import ctypes
+
+        from OpenGL import EGL
+
+        def extension(name: str, *argtypes):
+            return ctypes.CFUNCTYPE(ctypes.c_uint, *argtypes)(EGL.eglGetProcAddress(name))  # None: TypeError
+
+        pointer = ctypes.POINTER
+        query_devices = extension("eglQueryDevicesEXT", ctypes.c_int, pointer(ctypes.c_void_p), pointer(ctypes.c_int))
+        query_attribute = extension(
+            "eglQueryDeviceAttribEXT", ctypes.c_void_p, ctypes.c_int, pointer(ctypes.c_ssize_t)
+        )  # EGLAttrib is intptr_t
+        handles, count = (ctypes.c_void_p * 32)(), ctypes.c_int(0)
+        if not query_devices(32, handles, ctypes.byref(count)):
+            return []
+        devices = []
+        for handle in handles[: count.value]:
+            value = ctypes.c_ssize_t(-1)
+            found = query_attribute(handle, EGL_CUDA_DEVICE_NV, ctypes.byref(value)) and value.value >= 0
+            devices.append(int(value.value) if found else None)
+        EGL.eglGetError()  # the EGL_BAD_ATTRIBUTE of a device without the extension, cleared
+        return devices
+    except Exception:  # no libEGL, no PyOpenGL, or no device enumeration: nothing to match
+        return []
+
+
+def egl_device_of_cuda(egl_devices: list[int | None], cuda_device: int = 0) -> int | None:
+    """The position in EGL's device list (`egl_devices`, as `egl_cuda_devices` gives it) of the one that is
+    CUDA device `cuda_device`; None where none is, or several are."""
+    matches = [index for index, cuda in enumerate(egl_devices) if cuda == cuda_device]
+    return matches[0] if len(matches) == 1 else None
+
+
 def render_device() -> int | None:
-    """The EGL device this process renders on: MUJOCO_EGL_DEVICE_ID if set (benchmark.sh sets it to each run's
-    GPU); else the first of CUDA_VISIBLE_DEVICES when it lists GPU indices, the GPU that cuda:0 is (EGL numbers
-    the GPUs as nvidia-smi does, which robosuite assumes too); else 0 when it is empty (no GPU visible: the first
-    EGL device, Mesa's software renderer on a machine without a GPU); else None (unset, or GPU UUIDs / MIG ids,
-    which name no EGL device): the renderer's own choice."""
+    """The EGL device (a position in EGL's device list) this process renders on, by the first rule that applies:
+    1. MUJOCO_EGL_DEVICE_ID, if set;
+    2. where a GPU is visible (CUDA_VISIBLE_DEVICES unset or not empty), the EGL device whose EGL_CUDA_DEVICE_NV
+       is cuda:0, the GPU the run computes on: EGL lists every GPU in an order of its own, whatever
+       CUDA_VISIBLE_DEVICES says, with Mesa's software device among them where Mesa is installed;
+    3. where no EGL device says so (no NVIDIA EGL): the first of CUDA_VISIBLE_DEVICES when it lists GPU indices,
+       as if EGL numbered the GPUs as nvidia-smi does; 0 when it is empty (no GPU visible: the first EGL
+       device, Mesa's software renderer on a machine without a GPU); else None (unset, or GPU UUIDs / MIG
+       ids, which name no EGL device): the renderer's own choice."""
     chosen = os.environ.get("MUJOCO_EGL_DEVICE_ID")
     if chosen is not None:
         if not chosen.isdigit():
             raise DatasetError(f"MUJOCO_EGL_DEVICE_ID must be an EGL device index (0, 1, ...), got {chosen!r}")
         return int(chosen)
     visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is None or visible.strip():
+        device = egl_device_of_cuda(egl_cuda_devices(), 0)
+        if device is not None:
+            return device
     if visible is not None and re.fullmatch(r"\d+(,\d+)*", visible.replace(" ", "")):
         return int(visible.split(",")[0])
     return 0 if visible is not None and not visible.strip() else None
@@ -844,7 +895,8 @@ def render_device() -> int | None:
 
 def use_render_device(benchmark: str) -> None:
     """Point MuJoCo's and robosuite's EGL renderers at `render_device()` (robosuite asserts that its
-    device and MUJOCO_EGL_DEVICE_ID agree, and otherwise parses CUDA_VISIBLE_DEVICES as indices)."""
+    device and MUJOCO_EGL_DEVICE_ID agree, and otherwise parses CUDA_VISIBLE_DEVICES as indices; RobosuiteEnv
+    hides MUJOCO_EGL_DEVICE_ID from its import-time check)."""
     if os.environ.get("MUJOCO_GL") != "egl":
         return
     device = render_device()
@@ -929,6 +981,9 @@ class RobosuiteEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
     def __init__(self, env_args: dict, horizon: int = ROBOMIMIC_HORIZON, render: bool = False):
+        # robosuite asserts at import that MUJOCO_EGL_DEVICE_ID appears in CUDA_VISIBLE_DEVICES, as if EGL numbered
+        # the GPUs as CUDA does; it does not (render_device), so the id is hidden from that check, and read later
+        egl_device = os.environ.pop("MUJOCO_EGL_DEVICE_ID", None)
         try:
             import robosuite
             from robosuite.controllers.composite.composite_controller_factory import (
@@ -936,6 +991,9 @@ class RobosuiteEnv(gym.Env):
             )
         except ImportError:
             raise DatasetError("robomimic datasets need robosuite: pip install robosuite==1.5.2") from None
+        finally:
+            if egl_device is not None:
+                os.environ["MUJOCO_EGL_DEVICE_ID"] = egl_device
         from robosuite.environments.base import REGISTERED_ENVS
         from robosuite.robots import ROBOT_CLASS_MAPPING
 

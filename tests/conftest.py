@@ -19,12 +19,18 @@
   one server). Every request is logged in
   `http_server.requests`. The server thread lives for the session; its state is reset per test.
 
+- `no_gpus` (autouse): every test runs as if the machine had no GPU, unless it is marked `gpu`: an empty
+  CUDA_VISIBLE_DEVICES, an `nvidia-smi` that finds no GPU first on PATH, and torch (where imported) seeing none.
+- `path_without_nvidia_smi`: a PATH on which no `nvidia-smi` is found at all. Session-scoped.
+
 The file builders (`write_d4rl`, `write_robomimic`, ...) live in tests/fixtures.py.
 """
 
 from __future__ import annotations
 
+import os
 import re
+import sys
 import threading
 import time
 import urllib.parse
@@ -48,6 +54,54 @@ def robomimic_file(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def robomimic_dense_file(tmp_path_factory) -> Path:
     return make_lift_file(tmp_path_factory.mktemp("robomimic_dense") / "lift_dense_tiny.hdf5", shaped=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# No GPU, unless a test is about GPUs
+# ---------------------------------------------------------------------------------------------
+
+NO_GPU_SMI = "#!/bin/sh\necho 'No devices were found'\nexit 6\n"  # nvidia-smi where the driver finds no GPU
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "gpu: about GPUs: sets the GPUs it sees itself (the no_gpus fixture stays out)")
+
+
+@pytest.fixture(scope="session")
+def _no_gpu_bin(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("no_gpu_bin")
+    (folder / "nvidia-smi").write_text(NO_GPU_SMI)
+    (folder / "nvidia-smi").chmod(0o755)
+    return folder
+
+
+@pytest.fixture(autouse=True)
+def no_gpus(request, monkeypatch, _no_gpu_bin):
+    """A test not about GPUs sees none, on a GPU machine too: the scripts and benchmark.sh it starts get an empty
+    CUDA_VISIBLE_DEVICES and an nvidia-smi that finds no GPU, and torch in this process reports none."""
+    if request.node.get_closest_marker("gpu"):
+        return
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "")
+    monkeypatch.setenv("PATH", f"{_no_gpu_bin}{os.pathsep}{os.environ.get('PATH', '')}")
+    torch = sys.modules.get("torch")  # imported by the test modules at collection, if any needs it
+    if torch is not None:
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+        monkeypatch.setattr(torch.cuda, "device_count", lambda: 0)
+
+
+@pytest.fixture(scope="session")
+def path_without_nvidia_smi(tmp_path_factory) -> str:
+    """PATH less every nvidia-smi: a folder that holds one is replaced by a folder of links to its other files."""
+    folders = []
+    for folder in os.environ.get("PATH", "").split(os.pathsep):
+        if folder and (Path(folder) / "nvidia-smi").exists():
+            copy = tmp_path_factory.mktemp("without_nvidia_smi")
+            for item in Path(folder).iterdir():
+                if item.name != "nvidia-smi":
+                    (copy / item.name).symlink_to(item)
+            folder = str(copy)
+        folders.append(folder)
+    return os.pathsep.join(folders)
 
 
 @pytest.fixture

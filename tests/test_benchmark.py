@@ -35,12 +35,13 @@ TINY = [
 ]
 
 
+# benchmark.sh's settings that a user may have exported, left out; the GPUs are conftest's no_gpus' (none)
+SETTINGS = ("ALGOS", "DATASETS", "SEEDS", "JOBS", "RUNS", "RESULTS", "PROFILE", "LAUNCHER", "GPUS", "RUNS_PER_GPU",
+            "SBATCH_ARGS", "REPORT_SBATCH_ARGS", "REEVALUATE_BEST", "MUJOCO_EGL_DEVICE_ID")  # fmt: skip
+
+
 def bench(*args, cwd, env=None, timeout=120):
-    full_env = {
-        k: v
-        for k, v in os.environ.items()
-        if k not in ("ALGOS", "DATASETS", "SEEDS", "JOBS", "RUNS", "RESULTS", "PROFILE")
-    }
+    full_env = {k: v for k, v in os.environ.items() if k not in SETTINGS}
     full_env.update({"PYTHON": sys.executable, **(env or {})})
     return subprocess.run(
         ["bash", str(SCRIPT), *args], cwd=cwd, env=full_env, capture_output=True, text=True, timeout=timeout

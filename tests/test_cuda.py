@@ -2,7 +2,15 @@
 killed and resumed on cuda with --deterministic that ends as an uninterrupted one, a policy trained on cuda
 evaluated on the CPU, and the refusal of a cross-device resume. They run only where torch sees a GPU
 (`python -m pytest tests/test_cuda.py -m "slow or not slow"` on a GPU machine); elsewhere each is skipped
-with the reason. tests/test_devices.py holds the same paths as far as a CPU machine can."""
+with the reason. tests/test_devices.py holds the same paths as far as a CPU machine can.
+
+Run it on a GPU machine with one worker, so that one GPU run goes at a time (a GPU in exclusive-process mode
+takes one process):
+
+    python -m pytest tests/test_cuda.py -m "slow or not slow" -n 1
+
+The tests load the runs' checkpoints to the CPU (map_location="cpu"), so the worker holds no CUDA context
+while the runs it starts use the GPU."""
 
 import json
 import os
@@ -16,9 +24,12 @@ import torch
 from test_policy import assert_one_error_line, run_script
 from test_runs import assert_same_end, wait_for
 
-pytestmark = pytest.mark.skipif(
-    not torch.cuda.is_available(), reason="needs a GPU: torch.cuda.is_available() is False on this machine"
-)
+pytestmark = [
+    pytest.mark.gpu,  # the machine's own GPUs, not conftest's none
+    pytest.mark.skipif(
+        not torch.cuda.is_available(), reason="needs a GPU: torch.cuda.is_available() is False on this machine"
+    ),
+]
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ["bc", "fbc", "cql", "dt", "fdt"]
@@ -48,7 +59,7 @@ def test_two_tiny_epochs_on_cuda(algo, d4rl_file, tmp_path):
     run(command(algo, d4rl_file, tmp_path / "run", "--device", "cuda"))
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["device"] == "cuda" and config["hardware"] == torch.cuda.get_device_name(0)
-    assert torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=True)["device"] == "cuda"
+    assert torch.load(tmp_path / "run" / "checkpoint.pt", map_location="cpu", weights_only=True)["device"] == "cuda"
     assert json.loads((tmp_path / "run" / "summary.json").read_text())["final_score"] is not None
 
 
@@ -72,7 +83,7 @@ def test_dt_in_bf16_on_cuda_with_evaluation_workers_on_lift(robomimic_file, tmp_
 
 
 @pytest.mark.slow  # a kill and a resume
-@pytest.mark.parametrize("algo", ["bc", "cql"])
+@pytest.mark.parametrize("algo", ["bc", "cql", "dt"])  # dt: dropout on the CUDA generator, attention, LayerNorm
 def test_a_run_killed_and_resumed_on_cuda_with_deterministic_ends_as_uninterrupted(algo, d4rl_file, tmp_path):
     flags = ["--device", "cuda", "--deterministic"]
     run(command(algo, d4rl_file, tmp_path / "whole", *flags, epochs=4))
@@ -90,7 +101,7 @@ def test_a_run_killed_and_resumed_on_cuda_with_deterministic_ends_as_uninterrupt
     assert not (target / "summary.json").exists()
     run(command(algo, d4rl_file, target, *flags, "--resume", epochs=4))
     assert_same_end(target, tmp_path / "whole")
-    assert torch.load(target / "checkpoint.pt", weights_only=True)["device"] == "cuda"
+    assert torch.load(target / "checkpoint.pt", map_location="cpu", weights_only=True)["device"] == "cuda"
 
 
 @pytest.mark.parametrize("algo", ["bc", "cql", "dt"])

@@ -104,7 +104,8 @@ def tensors(value, path=""):
 
 
 def checkpoint_tensors(run_dir):
-    return tensors(torch.load(Path(run_dir) / "checkpoint.pt", weights_only=True))
+    """Its tensors on the CPU, whatever device the run computed on (this process holds no CUDA context)."""
+    return tensors(torch.load(Path(run_dir) / "checkpoint.pt", map_location="cpu", weights_only=True))
 
 
 def assert_same_end(run_dir, reference):

@@ -1,6 +1,11 @@
 """--capture-video: the first env of an evaluation batch records its episode, in gymnasium MuJoCo
 (EGL offscreen) and in robosuite (agentview camera), in this process or in a worker."""
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import bc
 import imageio
 import numpy as np
@@ -8,6 +13,8 @@ import pytest
 from test_bc import tiny
 
 import common
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def play_and_save(data, path, workers):
@@ -107,12 +114,91 @@ UUID = "GPU-5a3c1e2b-0000-1111-2222-333344445555"
     ],
 )
 def test_render_device_follows_the_gpu_the_run_computes_on(visible, chosen, expected, monkeypatch):
-    for name, value in (("CUDA_VISIBLE_DEVICES", visible), ("MUJOCO_EGL_DEVICE_ID", chosen)):
+    """Where EGL does not say which CUDA device each of its devices is (no NVIDIA EGL): CUDA_VISIBLE_DEVICES' rule."""
+    monkeypatch.setattr(common, "egl_cuda_devices", lambda: [None])  # Mesa's software device only, as here
+    set_environment(monkeypatch, CUDA_VISIBLE_DEVICES=visible, MUJOCO_EGL_DEVICE_ID=chosen)
+    assert common.render_device() == expected
+
+
+def set_environment(monkeypatch, **values):
+    for name, value in values.items():
         if value is None:
             monkeypatch.delenv(name, raising=False)
         else:
             monkeypatch.setenv(name, value)
+
+
+# EGL's device list as egl_cuda_devices gives it: each device's EGL_CUDA_DEVICE_NV, None for one that is no CUDA GPU
+PERMUTED = [None, 2, 1, 0, 5, 3, 4, 6]  # Mesa's software device first, then seven GPUs in an order of EGL's own
+
+
+@pytest.mark.parametrize(
+    "devices, cuda_device, expected",
+    [
+        (PERMUTED, 0, 3),
+        (PERMUTED, 5, 4),
+        (PERMUTED, 7, None),  # no such CUDA device
+        ([None, None, 0, None], 0, 2),  # CUDA_VISIBLE_DEVICES=2: EGL's others are outside what CUDA sees
+        ([None], 0, None),  # Mesa's alone
+        ([], 0, None),  # EGL lists nothing
+        ([0, 1, 0], 0, None),  # two say they are cuda:0: no guess
+    ],
+)
+def test_the_egl_device_of_a_cuda_device(devices, cuda_device, expected):
+    assert common.egl_device_of_cuda(devices, cuda_device) == expected
+
+
+@pytest.mark.parametrize(
+    "visible, chosen, devices, expected",
+    [
+        ("3", None, [None, None, None, None, 0, None, None, None], 4),  # a sweep's run on GPU 3: EGL's device 4
+        (None, None, PERMUTED, 3),  # every GPU visible: cuda:0's
+        ("2,3", None, [None, 1, None, 0], 3),
+        (UUID, None, [None, 0], 1),  # a UUID names no EGL device, but CUDA's device 0 does
+        ("3", None, [None], 3),  # no NVIDIA EGL: CUDA_VISIBLE_DEVICES' rule
+        ("3", None, [], 3),
+        ("3", "6", [None, 0], 6),  # MUJOCO_EGL_DEVICE_ID still wins, EGL not asked
+        ("", None, [None, 0], 0),  # no GPU visible: the first EGL device, EGL not asked
+    ],
+)
+def test_render_device_is_the_egl_device_of_cuda_0_where_egl_says(visible, chosen, devices, expected, monkeypatch):
+    asked = []
+    monkeypatch.setattr(common, "egl_cuda_devices", lambda: asked.append(1) or devices)
+    set_environment(monkeypatch, CUDA_VISIBLE_DEVICES=visible, MUJOCO_EGL_DEVICE_ID=chosen)
     assert common.render_device() == expected
+    assert asked == ([] if chosen is not None or visible == "" else [1])
+
+
+def test_robomimic_videos_on_a_gpu_named_by_uuid_render_on_its_egl_device(monkeypatch):
+    monkeypatch.setattr(common, "egl_cuda_devices", lambda: [None, 0])
+    set_environment(monkeypatch, CUDA_VISIBLE_DEVICES=UUID, MUJOCO_EGL_DEVICE_ID=None, MUJOCO_GL="egl")
+    common.use_render_device("robomimic")  # without the EGL list: one line, robosuite needs an index
+    assert os.environ["MUJOCO_EGL_DEVICE_ID"] == "1"
+
+
+def test_the_egl_query_runs_on_this_machines_egl():
+    """egl_cuda_devices against the real libEGL: a list, each entry a CUDA ordinal or None; on a machine without
+    NVIDIA's driver (Mesa's EGL) no device is a CUDA device."""
+    devices = common.egl_cuda_devices()
+    assert isinstance(devices, list) and all(d is None or (isinstance(d, int) and d >= 0) for d in devices)
+    if not Path("/dev/nvidiactl").exists():
+        assert set(devices) <= {None}
+
+
+def test_robosuite_does_not_refuse_an_egl_id_outside_cuda_visible_devices(robomimic_file):
+    """robosuite asserts at import that MUJOCO_EGL_DEVICE_ID appears in CUDA_VISIBLE_DEVICES, but EGL's id of
+    GPU 3 may be 4: the env is made, and the id is kept for the renderer."""
+    code = (
+        "import os, common\n"
+        f"env = common.load_dataset({str(robomimic_file)!r}).make_env()\n"
+        "env.reset(seed=0)\n"
+        "print(os.environ['MUJOCO_EGL_DEVICE_ID'])\n"
+    )
+    env = {**os.environ, "CUDA_VISIBLE_DEVICES": "3", "MUJOCO_EGL_DEVICE_ID": "4", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split()[-1] == "4"
 
 
 def test_a_render_device_that_is_not_an_index_is_one_line(monkeypatch):
