@@ -369,7 +369,7 @@ class OfflineDataset:
         workers = min(num_envs, default_eval_workers(self.benchmark) if workers is None else workers)
         rows = self.observations[:: max(1, len(self.observations) // 500)]  # what the check reads, not the whole data
         make_env = functools.partial(
-            _make_batch_env, self.benchmark, self.env_id, self.env_args, rows, self.act_dim, capture_video
+            _make_batch_env, self.benchmark, self.env_id, self.env_args, rows, capture_video, act_dim=self.act_dim
         )
         if workers <= 0:
             return BatchedEnvs([make_env(i) for i in range(num_envs)])
@@ -791,9 +791,9 @@ def _make_batch_env(
     env_id: str,
     env_args: dict | None,
     observations: np.ndarray,
-    act_dim: int,
     capture_video: bool,
     index: int,
+    act_dim: int | None = None,
 ) -> gym.Env:
     """Env `index` of an evaluation batch: the first is checked against `observations` and `act_dim`, and records
     its episodes if `capture_video` (after one test frame, so a missing renderer fails before training)."""
