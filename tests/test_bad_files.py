@@ -181,20 +181,26 @@ def check(variant: Path, refused: bool, names: str, twin) -> None:
         assert_same(result, twin_data)
 
 
-def sample(cases: list, every: int) -> list:
-    """Every case as a pytest param, one in `every` in the fast tier, the others in the full suite."""
-    return [pytest.param(*case, marks=() if i % every == 0 else pytest.mark.slow) for i, case in enumerate(cases)]
+def by_rule(cases: list, targets: list) -> list:
+    """The cases (target, rule[, in every demo]) as pytest params: in the fast tier each rule once, on the target
+    that moves with it (the 7th next: 7 is prime to the numbers of targets), in every demo for every other rule;
+    the rest in the full suite."""
+
+    def fast(target, rule, *every_demo) -> bool:
+        r = RULES.index(rule)
+        return targets.index(target) == 7 * r % len(targets) and every_demo in ((), (r % 2 == 1,))
+
+    return [pytest.param(*case, marks=() if fast(*case) else pytest.mark.slow) for case in cases]
 
 
 # ---------------------------------------------------------------------------------------------
 # In process: every variant
 # ---------------------------------------------------------------------------------------------
 
-# key-major, so one in 7 of the 60 runs each rule (and each key) once or twice in the fast tier
 D4RL_CASES = [(key, rule) for key in common.D4RL_KEYS for rule in RULES]
 
 
-@pytest.mark.parametrize("key, rule", sample(D4RL_CASES, 7))
+@pytest.mark.parametrize("key, rule", by_rule(D4RL_CASES, list(common.D4RL_KEYS)))
 def test_d4rl_variant(key, rule, d4rl_file, tmp_path):
     variant = d4rl_variant(d4rl_file, key, rule, tmp_path)
     check(variant, rule != "integer", key, lambda: d4rl_variant(d4rl_file, key, rule, tmp_path, twin=True))
@@ -203,7 +209,7 @@ def test_d4rl_variant(key, rule, d4rl_file, tmp_path):
 ROBOMIMIC_CASES = [(array, rule, every) for array in ROBOMIMIC_ARRAYS for rule in RULES for every in (False, True)]
 
 
-@pytest.mark.parametrize("array, rule, every_demo", sample(ROBOMIMIC_CASES, 19))
+@pytest.mark.parametrize("array, rule, every_demo", by_rule(ROBOMIMIC_CASES, ROBOMIMIC_ARRAYS))
 def test_robomimic_variant(array, rule, every_demo, robomimic_file, tmp_path):
     variant = robomimic_variant(robomimic_file, array, rule, every_demo, tmp_path)
     refused = rule != "integer" or array in INTEGER_REFUSED
@@ -351,7 +357,9 @@ def minari_dataset(tmp_path_factory):
 MINARI_RULES = ("rank_up", "integer", "bytes", "widen", "narrow", "nan", "inf")  # minari itself reads the keys
 
 
-@pytest.mark.parametrize("array, rule", sample([(a, r) for a in MINARI_ARRAYS for r in MINARI_RULES], 9))
+@pytest.mark.parametrize(
+    "array, rule", by_rule([(a, r) for a in MINARI_ARRAYS for r in MINARI_RULES], list(MINARI_ARRAYS))
+)
 def test_minari_episode_variant(array, rule, minari_dataset):
     good = minari_dataset.read_bytes()
     try:
