@@ -947,7 +947,10 @@ def make_d4rl_env(env_id: str, obs_dim: int | None = None, render: bool = False)
     frames = dict(render_mode="rgb_array", width=VIDEO_SIZE, height=VIDEO_SIZE, camera_name="track") if render else {}
     with warnings.catch_warnings():  # v4 is chosen on purpose (see D4RL_ENV_VERSION)
         warnings.simplefilter("ignore", DeprecationWarning)
-        env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS, **frames)
+        try:
+            env = gym.make(env_id, max_episode_steps=D4RL_MAX_EPISODE_STEPS, **frames)
+        except gym.error.Error as err:  # no such id or version, or one that needs what is not installed
+            raise DatasetError(f"gymnasium cannot make {env_id} ({err}): pass the right --env") from None
     if obs_dim is not None and env.observation_space.shape[0] != obs_dim:
         raise DatasetError(
             f"{env_id} observations have {env.observation_space.shape[0]} dims but the data has {obs_dim}: "
@@ -1008,10 +1011,6 @@ class RobosuiteEnv(gym.Env):
                     f"the file's env_args name the {kind} {unknown[0]!r}, which robosuite {robosuite.__version__} "
                     f"does not have (it has {', '.join(sorted(known))})"
                 )
-        # robomimic files made with robosuite <= 1.4 carry a per-arm controller config
-        kwargs["controller_configs"] = refactor_composite_controller_config(
-            kwargs["controller_configs"], robots[0], ["right"]
-        )
         self.dense = bool(kwargs.get("reward_shaping", False))
         # hard_reset stays on (robosuite's default): reloading the model at each reset is slower,
         # but a soft reset leaks state between episodes, and same seed must mean same episode
@@ -1028,7 +1027,17 @@ class RobosuiteEnv(gym.Env):
             kwargs.pop(key, None)
         # the file's device was the recording machine's; this one's is use_render_device's (-1: robosuite's choice)
         kwargs["render_gpu_device_id"] = int(os.environ.get("MUJOCO_EGL_DEVICE_ID", -1)) if render else -1
-        self.env = robosuite.make(env_args["env_name"], **kwargs)
+        try:  # what robosuite refuses of the file's env_args: an argument it does not take, a value of another type
+            # robomimic files made with robosuite <= 1.4 carry a per-arm controller config
+            kwargs["controller_configs"] = refactor_composite_controller_config(
+                kwargs["controller_configs"], robots[0], ["right"]
+            )
+            self.env = robosuite.make(env_args["env_name"], **kwargs)
+        except (TypeError, ValueError, KeyError) as err:
+            raise DatasetError(
+                f"robosuite {robosuite.__version__} cannot make {env_args['env_name']} from the file's env_args "
+                f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
+            ) from None
         self.horizon = horizon
         self.metadata = {
             "render_modes": ["rgb_array"],

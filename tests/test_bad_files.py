@@ -130,6 +130,7 @@ def env_args_variants() -> dict:
         variants[f"retype {key}"] = (edited(key, other), True)
     variants["unknown task"] = (edited("env_name", "Liftt"), True)
     variants["unknown robot"] = (edited("env_kwargs/robots", ["Pandaa"]), True)
+    variants["unknown argument"] = (edited("env_kwargs/no_such_argument", 1), True)  # robosuite.make's TypeError
     return variants
 
 
@@ -246,7 +247,13 @@ def test_the_rules_make_every_variant(d4rl_file, robomimic_file, tmp_path):
                 or not (np.array_equal(changed, good[array]))
             ), (array, rule)
         path.unlink()
-    assert len(D4RL_CASES) == 60 and len(ROBOMIMIC_CASES) == 220 and len(ENV_ARGS) == 20
+    assert len(D4RL_CASES) == 60 and len(ROBOMIMIC_CASES) == 220 and len(ENV_ARGS) == 21
+
+
+def test_an_env_gymnasium_does_not_have_is_one_line(d4rl_file):
+    data = common.load_dataset(str(d4rl_file), env="Hopper-v99")
+    with pytest.raises(DatasetError, match=r"^gymnasium cannot make Hopper-v99 \(.*\): pass the right --env$"):
+        data.make_env()
 
 
 # ---------------------------------------------------------------------------------------------
