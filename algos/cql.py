@@ -104,6 +104,17 @@ class Args:
     """wandb project name"""
 
 
+# the values this script's own flags may take: rule -> flags (the bookkeeping block checks those every script has)
+RANGES = {
+    "at least 1": ("target_update_period", "cql_n_actions", "actor_hidden_dims", "critic_hidden_dims"),
+    "above 0": ("policy_lr", "qf_lr", "cql_temperature"),
+    "at least 0": ("alpha_multiplier", "cql_min_q_weight"),
+    "finite": ("reward_scale", "reward_bias", "cql_target_action_gap"),
+    "in [0, 1]": ("discount",),
+    "in (0, 1]": ("soft_target_update_rate",),
+}
+
+
 def resolve_benchmark_defaults(args: Args, benchmark: str) -> Args:
     """Args with every `None` default filled in for "d4rl" (and minari) or "robomimic": the paper's table, read as
     CORL's CQL defaults on D4RL and robomimic's CQL defaults on robomimic."""
@@ -303,29 +314,23 @@ class CQL:
             [td_loss[0], td_loss[1], gap[0], gap[1], actor_loss, alpha, alpha_prime, q_data.mean()]
         ).detach()
 
+    PARTS = ("actor", "critic", "target_critic", "actor_optimizer", "critic_optimizer", "alpha_optimizer",
+             "alpha_prime_optimizer")  # fmt: skip
+
     def state_dict(self):
         return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "target_critic": self.target_critic.state_dict(),
+            **{name: getattr(self, name).state_dict() for name in self.PARTS},
             "log_alpha": self.log_alpha.detach().clone(),
             "log_alpha_prime": self.log_alpha_prime.detach().clone(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "alpha_optimizer": self.alpha_optimizer.state_dict(),
-            "alpha_prime_optimizer": self.alpha_prime_optimizer.state_dict(),
             "num_updates": self.num_updates,
         }
 
     def load_state_dict(self, state):
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.target_critic.load_state_dict(state["target_critic"])
+        for name in self.PARTS:
+            getattr(self, name).load_state_dict(state[name])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
             self.log_alpha_prime.copy_(state["log_alpha_prime"])
-        for name in ("actor_optimizer", "critic_optimizer", "alpha_optimizer", "alpha_prime_optimizer"):
-            getattr(self, name).load_state_dict(state[name])
         self.num_updates = state["num_updates"]
 
 
@@ -362,7 +367,7 @@ def bootstrap_stops(data):
 
 
 def main(args: Args):
-    device = start(args)  # the bookkeeping block at the end of this file: --deterministic, --device, the seeds
+    device = start(args, RANGES)  # the bookkeeping block at the end of this file: --deterministic, --device, the seeds
     if args.evaluate is not None:  # train nothing: play a policy file
         return evaluate_policy_file(args, device, actor_of, evaluate_policy)
     args = replace(args, dataset=args.dataset or "hopper-medium-replay")  # config.json records the one trained on
@@ -455,6 +460,7 @@ import os
 import pickle
 import platform
 import re
+import shutil
 import signal
 import sys
 import time
@@ -464,18 +470,76 @@ from pathlib import Path
 from tqdm import tqdm
 
 
-def start(args) -> torch.device:
-    """What every run does before it opens the data: floats, kernels, the device (checked), the seeds."""
+def start(args, ranges: dict) -> torch.device:
+    """What every run does before it opens the data: the flags checked (`ranges`: the script's own, beside its
+    Args), floats, kernels, the device (checked), the seeds."""
+    check_args(args, ranges)
     # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 arithmetic on them
     # is slow, and robomimic states near 0 (1e-33) drive weights and Adam's state there (docs/speed.md)
     torch.set_flush_denormal(True)
     if args.deterministic:  # CUDA kernels that add in a varying order are replaced or refused
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # read when cuBLAS starts: before any CUDA work
+        workspace = os.environ.get("CUBLAS_WORKSPACE_CONFIG")
+        if workspace not in (":4096:8", ":16:8"):  # cuBLAS's deterministic settings, read when it starts
+            if workspace is not None:
+                print(f"--deterministic: CUBLAS_WORKSPACE_CONFIG={workspace!r} replaced by ':4096:8'", file=sys.stderr)
+            os.environ["CUBLAS_WORKSPACE_CONFIG"] = ":4096:8"
         torch.use_deterministic_algorithms(True)
     device = resolve_device(args.device)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     return device
+
+
+# the values the flags every script has may take (each script adds its own, beside its Args): rule -> flags
+COMMON_RANGES = {
+    "in [0, 4294967295]": ("seed",),  # numpy's seeds
+    "at least 0": ("eval_seed", "eval_workers"),
+    "at least 1": (
+        "epochs",
+        "steps_per_epoch",
+        "batch_size",
+        "eval_every",
+        "eval_episodes",
+        "final_eval_episodes",
+        "eval_envs",
+    ),  # fmt: skip
+    "in (0, 1]": ("data_fraction",),
+}
+
+
+def in_range(value, rule: str, args) -> bool:
+    """Whether `value` is what `rule` says: "finite", "at least X", "above X", "in (X, Y]" (brackets as in
+    mathematics: included or not) or "a multiple of --flag"."""
+    if rule.startswith("a multiple of --"):
+        return value % getattr(args, rule.removeprefix("a multiple of --").replace("-", "_")) == 0
+    if not np.isfinite(value):
+        return False
+    if rule.startswith(("at least ", "above ")):
+        bound = float(rule.split()[-1])
+        return value >= bound if rule.startswith("at least") else value > bound
+    if rule.startswith("in "):
+        low, high = (float(x) for x in rule[4:-1].split(", "))
+        above_low = low <= value if rule[3] == "[" else low < value
+        return above_low and (value <= high if rule[-1] == "]" else value < high)
+    return rule == "finite"
+
+
+def check_args(args, ranges: dict) -> None:
+    """One error line for a flag outside its range (`ranges`: rule -> flags; each element of a tuple checked) or a
+    --run-dir that cannot be made, before anything is opened or written."""
+    for rules in (COMMON_RANGES, ranges):
+        for rule, names in rules.items():
+            for name in names:
+                value = getattr(args, name)
+                values = value if isinstance(value, tuple) else (value,)
+                if any(x is not None and not in_range(x, rule, args) for x in values):
+                    shown = " ".join(map(str, values))
+                    sys.exit(f"error: --{name.replace('_', '-')} must be {rule}, got {shown}")
+    if args.evaluate is None:  # the run folder: no existing folder above it may be a file
+        run_dir = Path(args.run_dir or "runs")
+        for folder in (run_dir, *run_dir.absolute().parents):
+            if folder.exists() and not folder.is_dir():
+                sys.exit(f"error: --run-dir {args.run_dir or 'runs/...'} cannot be made: {folder} is a file")
 
 
 def resolve_device(name: str | None) -> torch.device:
@@ -603,8 +667,6 @@ def evaluate_policy_file(args, device: torch.device, rebuild, play) -> dict:
     path = path / "policy_final.pt" if path.is_dir() else path
     if not path.is_file():
         sys.exit(f"error: no policy file {path}")
-    if args.eval_episodes < 1:
-        sys.exit(f"error: --eval-episodes must be at least 1, got {args.eval_episodes}")
     net, policy = load_policy(path, device, rebuild)
     config = policy["config"]
     # the env and the score's scale come from the dataset: the run's own unless --dataset names another
@@ -673,6 +735,16 @@ class Run:
         self.checkpoint = load_plain(self.checkpoint_path) if args.resume and self.checkpoint_path.exists() else None
         # before any tensor goes to a device: a resumed run continues on the device type it began on
         self.device = device if self.checkpoint is None else resume_device(args.device, self.checkpoint, self.dir)
+        here = {"hardware": hardware_name(self.device), "torch": str(torch.__version__), "cuda": torch.version.cuda}
+        self.starts = [*(self.checkpoint or {}).get("starts", []), here]  # what each session of the run ran on
+        if len(self.starts) > 1 and self.starts[-2] != here:  # other kernels: the numbers differ from then on
+            then, now = (f"{s['hardware']} (torch {s['torch']}, CUDA {s['cuda']})" for s in self.starts[-2:])
+            if args.deterministic:
+                sys.exit(
+                    f"error: {self.dir} ran on {then}, here is {now}: --deterministic continues a run exactly only "
+                    "on the same ones; resume it there, or without --deterministic for a close continuation, not equal"
+                )
+            print(f"warning: {self.dir} ran on {then} and continues on {now}: close to an uninterrupted run, not equal")
 
     def start(self, data, envs, config: dict, policy: dict, state: dict, generator: torch.Generator) -> int:
         """Load the checkpoint into `state` (objects with a state_dict) and `generator`, write config.json (the
@@ -693,6 +765,7 @@ class Run:
                 ckpt[k] for k in ("epoch", "evals", "clock", "wandb_id")
             )
             print(f"resuming {self.dir} after epoch {self.epoch}")
+        self.made_dir = not self.dir.exists()
         self.dir.mkdir(parents=True, exist_ok=True)
         self.config = {
             **asdict(self.args),
@@ -702,7 +775,8 @@ class Run:
             "num_trajectories": self.data.num_trajectories,
             "num_transitions": len(self.data.observations),
             "eval_workers": len(envs.workers),
-            "hardware": hardware_name(self.device),
+            "hardware": self.starts[-1]["hardware"],
+            "starts": self.starts,  # the hardware, torch and CUDA of each session, the first one first
         }
         save_atomic(self.dir / "config.json", lambda p: p.write_text(json.dumps(self.config, indent=2)))
         self.wandb = None
@@ -744,6 +818,8 @@ class Run:
             bad_step = (epoch - 1) * self.args.steps_per_epoch + step + 1
             name, value = list(losses)[column], values[step, column].item()
             named = f" ({name})" if len(losses) > 1 else ""
+            if not self.checkpoint_path.exists():  # nothing to resume from: nothing of this run is kept
+                shutil.rmtree(self.dir) if self.made_dir else (self.dir / "config.json").unlink(missing_ok=True)
             kept = (
                 f"the last good checkpoint is {self.checkpoint_path}"
                 if self.checkpoint_path.exists()
@@ -816,6 +892,7 @@ class Run:
             "evals": self.evals,
             "clock": self.clock,
             "wandb_id": self.wandb_id,
+            "starts": self.starts,
         }
         save_atomic(self.checkpoint_path, lambda p: torch.save(ckpt, p))
         self.lap()  # the checkpoint's time is neither training nor evaluation

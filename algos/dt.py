@@ -102,6 +102,17 @@ class Args:
     """wandb project name"""
 
 
+# the values this script's own flags may take: rule -> flags (the bookkeeping block checks those every script has)
+RANGES = {
+    "at least 1": ("context_len", "num_heads", "embed_dim", "num_layers", "max_ep_len"),
+    "a multiple of --num-heads": ("embed_dim",),  # each head reads embed_dim / num_heads of the width
+    "above 0": ("learning_rate", "grad_clip", "rtg_scale"),
+    "at least 0": ("weight_decay", "warmup_steps"),
+    "in [0, 1)": ("dropout",),
+    "finite": ("target_return",),
+}
+
+
 def returns_to_go(data):
     """(N,) undiscounted return-to-go of each row inside its trajectory; for sparsified D4RL it is
     the trajectory's total return on every row, for sparse robomimic 1 on a successful one."""
@@ -344,12 +355,10 @@ def evaluate_targets(model, envs, data, episodes, seed, targets, config, device)
 
 
 def main(args: Args):
-    device = start(args)  # the bookkeeping block at the end of this file: --deterministic, --device, the seeds
+    device = start(args, RANGES)  # the bookkeeping block at the end of this file: --deterministic, --device, the seeds
     if args.evaluate is not None:  # train nothing: play a policy file
         return evaluate_policy_file(args, device, model_of, evaluate_policy)
     args = replace(args, dataset=args.dataset or "hopper-medium-replay")  # config.json records the one trained on
-    if args.context_len is not None and args.context_len < 1:
-        raise common.DatasetError(f"--context-len must be at least 1, got {args.context_len}")
 
     # Data: sparse-reward trajectories (common.py) -> tensors on the device
     data = common.load_dataset(
@@ -480,6 +489,7 @@ import os
 import pickle
 import platform
 import re
+import shutil
 import signal
 import sys
 import time
@@ -489,18 +499,76 @@ from pathlib import Path
 from tqdm import tqdm
 
 
-def start(args) -> torch.device:
-    """What every run does before it opens the data: floats, kernels, the device (checked), the seeds."""
+def start(args, ranges: dict) -> torch.device:
+    """What every run does before it opens the data: the flags checked (`ranges`: the script's own, beside its
+    Args), floats, kernels, the device (checked), the seeds."""
+    check_args(args, ranges)
     # flush subnormal floats to 0, before torch starts its threads (they copy the flag): x86 arithmetic on them
     # is slow, and robomimic states near 0 (1e-33) drive weights and Adam's state there (docs/speed.md)
     torch.set_flush_denormal(True)
     if args.deterministic:  # CUDA kernels that add in a varying order are replaced or refused
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # read when cuBLAS starts: before any CUDA work
+        workspace = os.environ.get("CUBLAS_WORKSPACE_CONFIG")
+        if workspace not in (":4096:8", ":16:8"):  # cuBLAS's deterministic settings, read when it starts
+            if workspace is not None:
+                print(f"--deterministic: CUBLAS_WORKSPACE_CONFIG={workspace!r} replaced by ':4096:8'", file=sys.stderr)
+            os.environ["CUBLAS_WORKSPACE_CONFIG"] = ":4096:8"
         torch.use_deterministic_algorithms(True)
     device = resolve_device(args.device)
     torch.manual_seed(args.seed)
     np.random.seed(args.seed)
     return device
+
+
+# the values the flags every script has may take (each script adds its own, beside its Args): rule -> flags
+COMMON_RANGES = {
+    "in [0, 4294967295]": ("seed",),  # numpy's seeds
+    "at least 0": ("eval_seed", "eval_workers"),
+    "at least 1": (
+        "epochs",
+        "steps_per_epoch",
+        "batch_size",
+        "eval_every",
+        "eval_episodes",
+        "final_eval_episodes",
+        "eval_envs",
+    ),  # fmt: skip
+    "in (0, 1]": ("data_fraction",),
+}
+
+
+def in_range(value, rule: str, args) -> bool:
+    """Whether `value` is what `rule` says: "finite", "at least X", "above X", "in (X, Y]" (brackets as in
+    mathematics: included or not) or "a multiple of --flag"."""
+    if rule.startswith("a multiple of --"):
+        return value % getattr(args, rule.removeprefix("a multiple of --").replace("-", "_")) == 0
+    if not np.isfinite(value):
+        return False
+    if rule.startswith(("at least ", "above ")):
+        bound = float(rule.split()[-1])
+        return value >= bound if rule.startswith("at least") else value > bound
+    if rule.startswith("in "):
+        low, high = (float(x) for x in rule[4:-1].split(", "))
+        above_low = low <= value if rule[3] == "[" else low < value
+        return above_low and (value <= high if rule[-1] == "]" else value < high)
+    return rule == "finite"
+
+
+def check_args(args, ranges: dict) -> None:
+    """One error line for a flag outside its range (`ranges`: rule -> flags; each element of a tuple checked) or a
+    --run-dir that cannot be made, before anything is opened or written."""
+    for rules in (COMMON_RANGES, ranges):
+        for rule, names in rules.items():
+            for name in names:
+                value = getattr(args, name)
+                values = value if isinstance(value, tuple) else (value,)
+                if any(x is not None and not in_range(x, rule, args) for x in values):
+                    shown = " ".join(map(str, values))
+                    sys.exit(f"error: --{name.replace('_', '-')} must be {rule}, got {shown}")
+    if args.evaluate is None:  # the run folder: no existing folder above it may be a file
+        run_dir = Path(args.run_dir or "runs")
+        for folder in (run_dir, *run_dir.absolute().parents):
+            if folder.exists() and not folder.is_dir():
+                sys.exit(f"error: --run-dir {args.run_dir or 'runs/...'} cannot be made: {folder} is a file")
 
 
 def resolve_device(name: str | None) -> torch.device:
@@ -628,8 +696,6 @@ def evaluate_policy_file(args, device: torch.device, rebuild, play) -> dict:
     path = path / "policy_final.pt" if path.is_dir() else path
     if not path.is_file():
         sys.exit(f"error: no policy file {path}")
-    if args.eval_episodes < 1:
-        sys.exit(f"error: --eval-episodes must be at least 1, got {args.eval_episodes}")
     net, policy = load_policy(path, device, rebuild)
     config = policy["config"]
     # the env and the score's scale come from the dataset: the run's own unless --dataset names another
@@ -698,6 +764,16 @@ class Run:
         self.checkpoint = load_plain(self.checkpoint_path) if args.resume and self.checkpoint_path.exists() else None
         # before any tensor goes to a device: a resumed run continues on the device type it began on
         self.device = device if self.checkpoint is None else resume_device(args.device, self.checkpoint, self.dir)
+        here = {"hardware": hardware_name(self.device), "torch": str(torch.__version__), "cuda": torch.version.cuda}
+        self.starts = [*(self.checkpoint or {}).get("starts", []), here]  # what each session of the run ran on
+        if len(self.starts) > 1 and self.starts[-2] != here:  # other kernels: the numbers differ from then on
+            then, now = (f"{s['hardware']} (torch {s['torch']}, CUDA {s['cuda']})" for s in self.starts[-2:])
+            if args.deterministic:
+                sys.exit(
+                    f"error: {self.dir} ran on {then}, here is {now}: --deterministic continues a run exactly only "
+                    "on the same ones; resume it there, or without --deterministic for a close continuation, not equal"
+                )
+            print(f"warning: {self.dir} ran on {then} and continues on {now}: close to an uninterrupted run, not equal")
 
     def start(self, data, envs, config: dict, policy: dict, state: dict, generator: torch.Generator) -> int:
         """Load the checkpoint into `state` (objects with a state_dict) and `generator`, write config.json (the
@@ -718,6 +794,7 @@ class Run:
                 ckpt[k] for k in ("epoch", "evals", "clock", "wandb_id")
             )
             print(f"resuming {self.dir} after epoch {self.epoch}")
+        self.made_dir = not self.dir.exists()
         self.dir.mkdir(parents=True, exist_ok=True)
         self.config = {
             **asdict(self.args),
@@ -727,7 +804,8 @@ class Run:
             "num_trajectories": self.data.num_trajectories,
             "num_transitions": len(self.data.observations),
             "eval_workers": len(envs.workers),
-            "hardware": hardware_name(self.device),
+            "hardware": self.starts[-1]["hardware"],
+            "starts": self.starts,  # the hardware, torch and CUDA of each session, the first one first
         }
         save_atomic(self.dir / "config.json", lambda p: p.write_text(json.dumps(self.config, indent=2)))
         self.wandb = None
@@ -769,6 +847,8 @@ class Run:
             bad_step = (epoch - 1) * self.args.steps_per_epoch + step + 1
             name, value = list(losses)[column], values[step, column].item()
             named = f" ({name})" if len(losses) > 1 else ""
+            if not self.checkpoint_path.exists():  # nothing to resume from: nothing of this run is kept
+                shutil.rmtree(self.dir) if self.made_dir else (self.dir / "config.json").unlink(missing_ok=True)
             kept = (
                 f"the last good checkpoint is {self.checkpoint_path}"
                 if self.checkpoint_path.exists()
@@ -841,6 +921,7 @@ class Run:
             "evals": self.evals,
             "clock": self.clock,
             "wandb_id": self.wandb_id,
+            "starts": self.starts,
         }
         save_atomic(self.checkpoint_path, lambda p: torch.save(ckpt, p))
         self.lap()  # the checkpoint's time is neither training nor evaluation

@@ -183,6 +183,7 @@ def test_fbc_is_bc_plus_the_filter():
         fbc_src[start : fbc_src.index("\n\n\n", start) + 3],
         "    top_percent: float = 10.0\n"
         '    """D4RL: keep the trajectories whose return is in this top percent (robomimic: successful ones)"""\n',
+        '    "in (0, 100]": ("top_percent",),\n',
         '        + (f"__top{args.top_percent:g}" if args.top_percent != Args.top_percent else "")\n',
         "    data = data.select(keep_best_trajectories(data, args.top_percent))\n"
         '    print(f"kept {data.num_trajectories} trajectories, {len(data.observations)} transitions")\n',
