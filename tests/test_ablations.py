@@ -52,7 +52,7 @@ class RecordRewards(gym.Wrapper):
         return result
 
 
-@pytest.mark.parametrize("reward", ["sparse", "dense"])
+@pytest.mark.parametrize("reward", [pytest.param("sparse", marks=pytest.mark.slow), "dense"])  # robosuite episodes
 def test_robosuite_pays_the_reward_mode_and_dts_target_drops_by_it(robomimic_file, robomimic_dense_file, reward):
     """The real Lift env of a robomimic set pays what the training rewards were (success only, or
     robosuite's shaped reward for --reward dense), and DT's target drops by each reward it pays."""
@@ -179,6 +179,7 @@ def test_data_fraction_draws_nest_at_one_seed(d4rl_file):
     assert len({frozenset(h) for h in halves}) > 1
 
 
+@pytest.mark.slow  # five trainings; bc and dt on one draw: test_a_data_fraction_keeps_...
 def test_every_algorithm_trains_on_the_same_draw(d4rl_file, tmp_path, monkeypatch):
     """The five scripts load the data through common.load_dataset with the same fraction and seed, and
     train on what it returns (FBC/FDT filter that draw): the draw is the same trajectories for all."""

@@ -154,6 +154,7 @@ def test_batched_envs_stop_stepping_finished_episodes():
     envs.close()
 
 
+@pytest.mark.slow  # robosuite episodes (the D4RL test above holds the promise)
 def test_batched_envs_same_seeds_same_episodes_robomimic(robomimic_file):
     ds = common.load_dataset(str(robomimic_file))
     envs = ds.make_envs(1)

@@ -115,6 +115,21 @@ def test_each_algorithm_page_holds_its_scripts_flag_table(script):
     assert tables == [flag_table(script)], f"docs/algorithms/{script}.md's flags differ from {script}.py's Args"
 
 
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_each_docstring_is_one_line_of_at_most_100_characters(script):
+    """What `--help` prints for a flag is its docstring: one terminal line (test_help.py runs --help itself)."""
+    source = (ROOT / "algos" / f"{script}.py").read_text()
+    (cls,) = [n for n in ast.parse(source).body if isinstance(n, ast.ClassDef) and n.name == "Args"]
+    docs = {
+        field.target.id: after.value.value.strip()
+        for field, after in zip(cls.body, cls.body[1:])
+        if isinstance(field, ast.AnnAssign) and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+    }
+    assert len(docs) == len(args_fields(source))
+    too_long = {name: doc for name, doc in docs.items() if "\n" in doc or len(doc) > 100}
+    assert not too_long, too_long
+
+
 @pytest.mark.parametrize(
     "script", ["bc", pytest.param("cql", marks=pytest.mark.slow), pytest.param("dt", marks=pytest.mark.slow)]
 )

@@ -79,7 +79,13 @@ def test_the_parser_reads_one_line_two_lines_and_long_help():
     assert [p.split(":")[0] for p in problems(text)] == ["--curves, --no-curves", "--algos {None}|{[STR [STR ...]]}"]
 
 
-@pytest.mark.parametrize("script", [f"algos/{a}.py" for a in ("bc", "fbc", "cql", "dt", "fdt")] + ["report.py"])
+# bc and report.py in the fast tier (test_flag_tables.py holds every script's docstrings to one line there), all six
+# in the full suite
+@pytest.mark.parametrize(
+    "script",
+    ["algos/bc.py", "report.py"]
+    + [pytest.param(f"algos/{a}.py", marks=pytest.mark.slow) for a in ("fbc", "cql", "dt", "fdt")],
+)
 def test_each_option_has_one_line_of_help(script):
     env = {**os.environ, "COLUMNS": str(COLUMNS), "PYTHONPATH": str(ROOT)}
     shown = subprocess.run([sys.executable, script, "--help"], cwd=ROOT, env=env, capture_output=True, text=True)

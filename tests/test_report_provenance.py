@@ -194,6 +194,7 @@ def test_the_figures_name_their_metric_inside_them(sweep, tmp_path, monkeypatch)
             assert f"sparsified D4RL, {heading}" in titles[f"d4rl_{metric}_{plot}.png"]
 
 
+@pytest.mark.slow  # every PNG of a report; the rule itself: test_a_png_over_the_limit_...
 def test_every_png_of_a_report_is_under_the_docs_limit(sweep, tmp_path):
     report_of(sweep, tmp_path, curves=True, expected_seeds=2)
     pngs = sorted((tmp_path / "out").rglob("*.png"))
@@ -212,6 +213,7 @@ def test_a_png_over_the_limit_is_written_again_at_a_lower_resolution(tmp_path, m
     plt.close(fig)
 
 
+@pytest.mark.slow  # every PNG of a report; the rule itself: test_a_png_over_the_limit_...
 def test_every_png_a_report_writes_keeps_the_limit(sweep, tmp_path, monkeypatch):
     """With a limit below what the plots take at their resolution, each is written smaller."""
     monkeypatch.setattr(figures, "MAX_PNG_BYTES", 25_000)

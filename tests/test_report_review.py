@@ -169,6 +169,7 @@ def test_the_bold_rule_says_what_happens_on_average_rows(tmp_path):
     assert "Bold: best mean of the row." not in md
 
 
+@pytest.mark.slow  # every figure of a report drawn and measured
 def test_every_title_and_legend_fits_inside_its_figure(tmp_path, saved_figures):
     """A long local file name, Half Cheetah's longest row, and the conditioning plot's six lines."""
     root = tmp_path / "runs"

@@ -129,6 +129,7 @@ def test_unequal_seeds_use_the_common_seeds_and_name_the_rest(tmp_path):
     assert "unfinished: `walker2d-medium` seed 2" in line
 
 
+@pytest.mark.slow  # the aggregate PNGs, drawn three times
 def test_pngs_are_written_and_the_same_seed_gives_the_same_report(text, tmp_path):
     md, out, root = text
     pngs = sorted((out / "aggregates").glob("*.png"))
@@ -214,6 +215,7 @@ def test_ablation_runs_stay_out_of_the_paper_tables_and_get_their_sections(tmp_p
     assert "| Hopper - Medium |" in ablations and "FBC top 1%" in ablations
 
 
+@pytest.mark.slow  # the ablation PNGs; the sections' place: test_ablation_runs_stay_out_of_the_paper_tables_...
 def test_ablation_sections_have_the_paper_layout_plots_and_the_dense_aggregates(tmp_path):
     """Per benchmark a row per dataset and an average row; DT − FBC per dataset and reward mode; the
     dense rows' IQM and P(DT > FBC) with bootstrap CIs; a score-vs-setting PNG per swept dataset."""
