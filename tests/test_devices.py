@@ -5,6 +5,7 @@ another, files load to the CPU so a device problem is never reported as a bad fi
 changes nothing on the CPU, and DT's masked loss needs no host synchronization. tests/test_cuda.py holds
 the same paths on a GPU."""
 
+import json
 import os
 import subprocess
 import sys
@@ -259,6 +260,68 @@ def test_deterministic_runs_equal_default_runs_on_the_cpu(script, d4rl_file, tmp
     played = [[{k: v for k, v in row.items() if k != "wall_s"} for row in read_evals(tmp_path / name)]
               for name in ("deterministic", "default")]  # fmt: skip
     assert played[0] == played[1]
+
+
+@pytest.mark.parametrize("workspace, replaced", [(":0:0", True), ("", True), (None, False), (":16:8", False)])
+def test_deterministic_sets_a_deterministic_cublas_workspace_saying_so(workspace, replaced, restore_determinism,
+                                                                       monkeypatch, capsys):  # fmt: skip
+    """A value a site exports (`:0:0`, or empty) would make the first GEMM raise: it is replaced, in one line."""
+    if workspace is not None:
+        monkeypatch.setenv("CUBLAS_WORKSPACE_CONFIG", workspace)
+    bc = MODULES["bc"]
+    bc.start(bc.Args(device="cpu", deterministic=True), bc.RANGES)
+    assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == (":16:8" if workspace == ":16:8" else ":4096:8")
+    said = [line for line in capsys.readouterr().err.splitlines() if "CUBLAS_WORKSPACE_CONFIG" in line]
+    assert said == (
+        [f"--deterministic: CUBLAS_WORKSPACE_CONFIG={workspace!r} replaced by ':4096:8'"] if replaced else []
+    )
+
+
+def as_if_run_on(path, hardware, cuda="12.8"):
+    """Rewrite a checkpoint's record of the sessions so far: as if the run had begun on `hardware`."""
+    checkpoint = torch.load(path, weights_only=True)
+    checkpoint["starts"] = [{"hardware": hardware, "torch": "2.13.0", "cuda": cuda}]
+    torch.save(checkpoint, path)
+
+
+@pytest.mark.parametrize("script", ["bc", pytest.param("dt", marks=pytest.mark.slow)])
+def test_a_resume_on_other_hardware_warns_and_config_names_every_session(script, d4rl_file, tmp_path, capsys):
+    args = interrupted_run(script, d4rl_file, tmp_path / "run")
+    as_if_run_on(tmp_path / "run" / "checkpoint.pt", "NVIDIA A100-SXM4-80GB")
+    capsys.readouterr()
+    MODULES[script].main(args)
+    warnings = [line for line in capsys.readouterr().out.splitlines() if line.startswith("warning:")]
+    assert (
+        len(warnings) == 1 and "ran on NVIDIA A100-SXM4-80GB (torch 2.13.0, CUDA 12.8) and continues on" in warnings[0]
+    )
+    assert "close to an uninterrupted run, not equal" in warnings[0]
+    starts = json.loads((tmp_path / "run" / "config.json").read_text())["starts"]
+    assert [s["hardware"] for s in starts][0] == "NVIDIA A100-SXM4-80GB" and len(starts) == 2
+    assert starts[1] == {"hardware": starts[1]["hardware"], "torch": str(torch.__version__), "cuda": torch.version.cuda}
+
+
+@pytest.mark.parametrize("script", ["bc", pytest.param("cql", marks=pytest.mark.slow)])
+def test_a_deterministic_resume_on_other_hardware_is_refused_leaving_the_run(script, d4rl_file, tmp_path,
+                                                                             restore_determinism):  # fmt: skip
+    args = interrupted_run(script, d4rl_file, tmp_path / "run", deterministic=True)
+    as_if_run_on(tmp_path / "run" / "checkpoint.pt", "NVIDIA H100 80GB HBM3")
+    before = {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()}
+    with pytest.raises(SystemExit) as refused:
+        MODULES[script].main(args)
+    message = str(refused.value)
+    assert message.startswith("error: ") and "\n" not in message
+    assert "ran on NVIDIA H100 80GB HBM3 (torch 2.13.0, CUDA 12.8)" in message
+    assert "without --deterministic for a close continuation, not equal" in message
+    assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir() if p.is_file()} == before
+
+
+def test_a_resume_on_the_same_hardware_says_nothing_and_records_both_sessions(d4rl_file, tmp_path, capsys):
+    args = interrupted_run("bc", d4rl_file, tmp_path / "run")
+    capsys.readouterr()
+    MODULES["bc"].main(args)
+    assert "warning:" not in capsys.readouterr().out
+    starts = json.loads((tmp_path / "run" / "config.json").read_text())["starts"]
+    assert len(starts) == 2 and starts[0] == starts[1]
 
 
 @pytest.mark.parametrize("script", ["dt", "fdt"])
