@@ -239,10 +239,11 @@ def test_a_dead_eval_worker_is_a_clear_error(d4rl_file):
 def test_an_error_in_an_eval_worker_names_it(d4rl_file):
     import functools
 
-    make_env = functools.partial(common._make_batch_env, "d4rl", "NoSuchEnv-v0", None, np.zeros((1, 11)), False)
+    # an env id that is not a string: a bug, not bad input (an id gymnasium lacks is a DatasetError of its own)
+    make_env = functools.partial(common._make_batch_env, "d4rl", 7, None, np.zeros((1, 11)), False)
     with pytest.raises(DatasetError) as excinfo:
-        common.BatchedEnvs.in_workers(make_env, 3, 2, "NoSuchEnv-v0")
-    assert one_line(excinfo).startswith("evaluation worker 0 of NoSuchEnv-v0 (envs [0, 2]) NameNotFound: ")
+        common.BatchedEnvs.in_workers(make_env, 3, 2, "env-7")
+    assert one_line(excinfo).startswith("evaluation worker 0 of env-7 (envs [0, 2]) TypeError: ")
     # the data check of env 0 runs in its worker and its own message arrives as it is
     wrong = common.load_dataset(str(d4rl_file), env="walker2d")
     with pytest.raises(DatasetError, match="Walker2d-v4 observations have 17 dims but the data has 11"):
