@@ -997,14 +997,17 @@ class RobosuiteEnv(gym.Env):
         finally:
             if egl_device is not None:
                 os.environ["MUJOCO_EGL_DEVICE_ID"] = egl_device
+        from robosuite.controllers import ALL_COMPOSITE_CONTROLLERS, ALL_PART_CONTROLLERS
         from robosuite.environments.base import REGISTERED_ENVS
         from robosuite.robots import ROBOT_CLASS_MAPPING
 
         kwargs = dict(env_args["env_kwargs"])
         robots = kwargs["robots"] if isinstance(kwargs["robots"], list) else [kwargs["robots"]]
+        controller = [kwargs["controller_configs"]["type"]] if "type" in kwargs["controller_configs"] else []
         for kind, names, known in (
             ("task", [env_args["env_name"]], REGISTERED_ENVS),
             ("robot", robots, ROBOT_CLASS_MAPPING),
+            ("controller", controller, {*ALL_PART_CONTROLLERS, *ALL_COMPOSITE_CONTROLLERS}),
         ):
             if unknown := [n for n in names if not isinstance(n, str) or n not in known]:
                 raise DatasetError(

@@ -130,6 +130,7 @@ def env_args_variants() -> dict:
         variants[f"retype {key}"] = (edited(key, other), True)
     variants["unknown task"] = (edited("env_name", "Liftt"), True)
     variants["unknown robot"] = (edited("env_kwargs/robots", ["Pandaa"]), True)
+    variants["unknown controller"] = (edited("env_kwargs/controller_configs/type", "NOPE"), True)
     variants["unknown argument"] = (edited("env_kwargs/no_such_argument", 1), True)  # robosuite.make's TypeError
     return variants
 
