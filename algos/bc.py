@@ -140,7 +140,7 @@ def evaluate(actor, envs, data, num_episodes, seed, device):
 
 
 def main(args: Args):
-    device = start(args, RANGES)  # the bookkeeping block at the end of this file: --deterministic, --device, the seeds
+    device = start(args, RANGES)  # the flags, --deterministic, --device, the seeds (the block at this file's end)
     if args.evaluate is not None:  # train nothing: play a policy file
         return evaluate_policy_file(args, device, actor_of, evaluate_policy)
     args = replace(args, dataset=args.dataset or "hopper-medium-replay")  # config.json records the one trained on
@@ -156,7 +156,7 @@ def main(args: Args):
     run = Run(args, data.name, variant, device)  # the run folder; with --resume, its checkpoint
     if run.summary:
         return run.summary
-    device = run.device
+    device = run.device  # resumed: the device type the run began on
     obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
     obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
     print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
@@ -629,7 +629,7 @@ class Run:
             "return_mean": float(returns.mean()),  # plain floats: the checkpoint loads with weights_only=True
             "return_std": float(returns.std()),
             "score": float(scores.mean()),
-            **columns,
+            **{key: float(value) for key, value in columns.items()},
         }
         self.evals.append(row)
         if self.wandb:

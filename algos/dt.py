@@ -343,9 +343,8 @@ def evaluation_targets(args: Args, data) -> tuple[list, float]:
         default_target = float(np.add.reduceat(data.rewards, data.traj_starts).max())
     else:
         default_target = ROBOMIMIC_TARGET_RETURN
-    return list(args.target_return or [default_target]), args.rtg_scale or (
-        1000.0 if d4rl else max(default_target, 1.0)
-    )
+    rtg_scale = args.rtg_scale or (1000.0 if d4rl else max(default_target, 1.0))
+    return list(args.target_return or [default_target]), rtg_scale
 
 
 def evaluate_targets(model, envs, data, episodes, seed, targets, config, device) -> list:
@@ -355,7 +354,7 @@ def evaluate_targets(model, envs, data, episodes, seed, targets, config, device)
 
 
 def main(args: Args):
-    device = start(args, RANGES)  # the bookkeeping block at the end of this file: --deterministic, --device, the seeds
+    device = start(args, RANGES)  # the flags, --deterministic, --device, the seeds (the block at this file's end)
     if args.evaluate is not None:  # train nothing: play a policy file
         return evaluate_policy_file(args, device, model_of, evaluate_policy)
     args = replace(args, dataset=args.dataset or "hopper-medium-replay")  # config.json records the one trained on
@@ -374,7 +373,7 @@ def main(args: Args):
     run = Run(args, data.name, variant, device)  # the run folder; with --resume, its checkpoint
     if run.summary:
         return run.summary
-    device = run.device
+    device = run.device  # resumed: the device type the run began on
     targets, rtg_scale = evaluation_targets(args, data)
     obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
     obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
@@ -428,21 +427,15 @@ def main(args: Args):
             optimizer.step()
             scheduler.step()
             losses[step] = loss.detach()
-        run.log_train(
-            epoch,
-            {"action_loss": losses},
-            {"charts/learning_rate": scheduler.get_last_lr()[0]},
-        )
+        run.log_train(epoch, {"action_loss": losses}, {"charts/learning_rate": scheduler.get_last_lr()[0]})
 
         if epoch % args.eval_every == 0 or epoch == args.epochs:
             episodes = args.final_eval_episodes if epoch == args.epochs else args.eval_episodes
             results = evaluate_targets(model, envs, data, episodes, run.eval_seed, targets, run.config, device)
-            columns = {  # with several targets, each one's numbers too (the first's are the row's own)
-                f"{key}@{target:g}": float(values.mean())
-                for target, (returns, scores) in zip(targets, results)
-                if len(targets) > 1
-                for key, values in (("return_mean", returns), ("score", scores))
-            }
+            columns = {}  # with several targets, each one's numbers too (the row's own are the first's)
+            if len(targets) > 1:
+                for target, (returns, scores) in zip(targets, results):
+                    columns[f"return_mean@{target:g}"], columns[f"score@{target:g}"] = returns.mean(), scores.mean()
             run.log_eval(epoch, episodes, *results[0], columns)
         run.save_checkpoint(epoch)
     return run.finish({"precision": args.precision, "context_len": K, "target_return": targets})
@@ -882,7 +875,7 @@ class Run:
             "return_mean": float(returns.mean()),  # plain floats: the checkpoint loads with weights_only=True
             "return_std": float(returns.std()),
             "score": float(scores.mean()),
-            **columns,
+            **{key: float(value) for key, value in columns.items()},
         }
         self.evals.append(row)
         if self.wandb:
