@@ -203,12 +203,17 @@ def test_eval_workers_play_the_same_episodes_as_this_process(layout, d4rl_file, 
         here.close(), there.close()
 
 
-def test_eval_workers_default_per_benchmark(d4rl_file, robomimic_file, monkeypatch):
+def test_eval_workers_default_per_benchmark(d4rl_file, monkeypatch):
     monkeypatch.setattr(common.os, "sched_getaffinity", lambda pid: {0, 1, 2})
     assert common.default_eval_workers("robomimic") == 3 and common.default_eval_workers("d4rl") == 0
     hopper = common.load_dataset(str(d4rl_file)).make_envs(2)
     assert not hopper.workers and len(hopper.envs) == 2
     hopper.close()
+
+
+@pytest.mark.slow  # robosuite envs made in worker processes
+def test_robomimic_gets_no_more_eval_workers_than_envs(robomimic_file, monkeypatch):
+    monkeypatch.setattr(common.os, "sched_getaffinity", lambda pid: {0, 1, 2})
     lift = common.load_dataset(str(robomimic_file)).make_envs(2)  # no more workers than envs
     assert len(lift.workers) == 2
     lift.close()

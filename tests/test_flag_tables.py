@@ -131,7 +131,8 @@ def test_each_docstring_is_one_line_of_at_most_100_characters(script):
 
 
 @pytest.mark.parametrize(
-    "script", ["bc", pytest.param("cql", marks=pytest.mark.slow), pytest.param("dt", marks=pytest.mark.slow)]
+    "script",
+    [pytest.param(s, marks=pytest.mark.slow) for s in ("bc", "cql", "dt")],  # --help: a start each
 )
 def test_the_table_names_every_flag_help_prints(script):
     """Each `--flag` of `--help` is a row, so the page cannot miss one that tyro adds from `Args`."""
