@@ -388,3 +388,23 @@ def test_the_project_installs_as_printed(command):
                           capture_output=True, text=True, timeout=600)  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     assert re.search(r"(?m)^Would install .*sparse-dt-vs-fbc-", done.stdout), done.stdout[-2000:]
+
+
+def test_the_runs_folder_keeps_every_sweeps_seeds_and_report_py_reads_their_count(clone):
+    """Two sweeps into one folder: seeds.txt holds both one's seeds, which --expected-seeds defaults to; a dry run
+    and a re-evaluation write nothing there; a seeds.txt that is not seeds is one error line."""
+    from reporting.cli import swept_seeds
+
+    paper_runs(clone.repo / "runs")
+    seeds = clone.repo / "runs" / "seeds.txt"
+    for sweep in ('SEEDS="1"', 'SEEDS="0 1"', 'SEEDS="0"'):
+        done = clone.run(f'ALGOS="fbc dt" DATASETS=hopper-medium {sweep} bash benchmark.sh --no-report')
+        assert done.returncode == 0, done.stderr
+    assert seeds.read_text() == "0 1\n"
+    clone.run('ALGOS="fbc dt" DATASETS=hopper-medium SEEDS="0 1 2 3" bash benchmark.sh --dry-run')
+    clone.run('ALGOS="fbc dt" DATASETS=hopper-medium SEEDS="0 1 2 3" bash benchmark.sh --reevaluate-best --dry-run')
+    assert seeds.read_text() == "0 1\n"
+    assert swept_seeds(clone.repo / "runs") == 2 and swept_seeds(clone.repo / "none") == 5
+    seeds.write_text("0 one\n")
+    with pytest.raises(SystemExit, match=r"^error: .*seeds.txt holds '0 one\\n', not seeds: delete it or pass"):
+        swept_seeds(clone.repo / "runs")
