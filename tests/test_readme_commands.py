@@ -159,14 +159,16 @@ def in_process(clone, command: str, extra: str) -> None:
     argv = shlex.split(command) + shlex.split(extra)
     assert argv[0] == "python" and argv[1].endswith(".py")
     module = importlib.import_module(Path(argv[1]).stem)
-    before, home = os.getcwd(), os.environ.get("HOME")
+    before, environ = os.getcwd(), dict(os.environ)
     os.chdir(clone.repo)
-    os.environ["HOME"] = str(clone.home)
+    os.environ.clear()
+    os.environ.update(clone.env)  # the clone's HOME, no D4RL_DATASET_DIR of the user's
     try:
         module.main(tyro.cli(module.Args, args=argv[2:]))
     finally:
         os.chdir(before)
-        os.environ.pop("HOME") if home is None else os.environ.update(HOME=home)
+        os.environ.clear()
+        os.environ.update(environ)
 
 
 def check_one_fbc_run(clone):
