@@ -248,7 +248,7 @@ def test_the_rules_make_every_variant(d4rl_file, robomimic_file, tmp_path):
                 or not (np.array_equal(changed, good[array]))
             ), (array, rule)
         path.unlink()
-    assert len(D4RL_CASES) == 60 and len(ROBOMIMIC_CASES) == 220 and len(ENV_ARGS) == 21
+    assert len(D4RL_CASES) == 60 and len(ROBOMIMIC_CASES) == 220 and len(ENV_ARGS) == 22
 
 
 def test_an_env_gymnasium_does_not_have_is_one_line(d4rl_file):

@@ -31,7 +31,7 @@ TABLE_REEVALUATION = TABLE_SWEEP + " --reevaluate-best"
 CPU_TORCH = "pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu"
 
 NOT_RUN = {
-    CPU_TORCH: "downloads torch from PyTorch's index; .ci/run installs torch so, into a fresh environment",
+    CPU_TORCH: "downloads torch from PyTorch's index; .ci/run installs the same CPU wheel into a fresh environment",
     "pip install torch==2.13.0": "the default index's CUDA build, several GB; no test needs it",
     "python -m pytest": "the fast tier: this test is part of it",
     'python -m pytest -m "slow or not slow" -n auto': "the full suite, which .ci/run runs: this test is part of it",
