@@ -43,16 +43,15 @@ CASES = (
     + [("dt", "dense_on_sparse"), ("dt", "context_len"), ("fdt", "context_len")]
     + [(s, c) for s in ("fbc", "fdt") for c in ("no_success", "top_percent", "top_percent_robomimic")]
 )
-# the fast tier runs each refusal through one script (every script carries one); the full suite runs them all
+# the fast tier runs each refusal through one script (every script carries one); the full suite runs them all.
+# A flag out of its range (top_percent, context_len) is test_flags.py's in the fast tier
 FAST = {
     ("cql", "unknown"),
     ("dt", "missing"),
     ("bc", "nan"),
     ("fdt", "env"),
     ("dt", "dense_on_sparse"),
-    ("fdt", "context_len"),
     ("fbc", "no_success"),
-    ("fdt", "top_percent"),
     ("fbc", "top_percent_robomimic"),
 }
 

@@ -105,7 +105,7 @@ def test_every_numeric_flag_has_a_rule(script):
 @pytest.mark.parametrize(
     "script, flags, expected",
     [
-        ("bc", ["--epochs", "0"], "--epochs must be at least 1, got 0"),
+        pytest.param("bc", ["--epochs", "0"], "--epochs must be at least 1, got 0", marks=pytest.mark.slow),
         pytest.param("bc", ["--hidden-dim", "0"], "--hidden-dim must be at least 1, got 0", marks=pytest.mark.slow),
         ("dt", ["--embed-dim", "130", "--num-heads", "4"], "--embed-dim must be a multiple of --num-heads, got 130"),
         pytest.param("cql", ["--discount", "1.5"], "--discount must be in [0, 1], got 1.5", marks=pytest.mark.slow),

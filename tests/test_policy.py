@@ -297,7 +297,6 @@ FAST_BAD_CASES = {
     ("fdt", "truncated"),
     ("cql", "other_algo"),
     ("bc", "missing_file"),
-    ("dt", "missing_folder"),
     ("dt", "old_run"),
     ("bc", "sizes"),
     ("dt", "resume"),

@@ -356,6 +356,7 @@ def test_no_ablation_section_without_ablation_runs(text):
     assert "## Ablations" not in md
 
 
+@pytest.mark.slow  # five trainings; the fast tier reads real outputs kept in tests/data (test_report_bytes.py)
 def test_report_reads_the_real_output_of_every_script(d4rl_file, tmp_path):
     """Not hand-made folders: what bc, fbc, cql, dt (two targets: its score@ columns) and fdt write."""
     import bc
