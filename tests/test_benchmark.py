@@ -292,15 +292,19 @@ def test_a_failed_run_is_reported_with_its_log_and_does_not_stop_the_others(tmp_
 
 @pytest.mark.slow  # a sweep
 def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
-    # the interpreter named in PYTHON records where each run was placed and when it ran, around the real one
+    # the interpreter named in PYTHON records where each run was placed, when it ran and which device it was told,
+    # around the real one, which trains on the CPU in the GPU's stead (this machine has none)
     wrapper = tmp_path / "python"
     wrapper.write_text(
         "#!/usr/bin/env bash\n"
+        f'case "$1" in *.py) ;; *) exec {sys.executable} "$@" ;; esac  # benchmark.sh\'s own probes: not a run\n'
         'log="$(dirname "$0")/placements.txt"\n'
         f'echo "$CUDA_VISIBLE_DEVICES $({sys.executable} -c "import os; print(*sorted(os.sched_getaffinity(0)))")"'
         ' >> "$log"\n'
         'echo "start $(date +%s.%N) $OMP_NUM_THREADS" >> "$log"\n'
-        f'{sys.executable} "$@"; rc=$?\n'
+        'args=(); told=""; for a in "$@"; do [ "$told" = --device ] && echo "device $a" >> "$log" && a=cpu; '
+        'args+=("$a"); told="$a"; done\n'
+        f'{sys.executable} "${{args[@]}}"; rc=$?\n'
         'echo "end $(date +%s.%N)" >> "$log"\n'
         "exit $rc\n"
     )
@@ -311,13 +315,16 @@ def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
         "SEEDS": "0 1",
         "JOBS": "2",
         "GPUS": "3 5",
+        "CUDA_VISIBLE_DEVICES": "0,1,2,3,4,5",  # the GPUs the box has (the no_gpus fixture's empty list replaced)
         "RUNS": str(tmp_path / "runs"),
     }
-    proc = bench("--no-report", "--", *TINY, cwd=tmp_path, env={**env, "PYTHON": str(wrapper)}, timeout=300)
+    on_gpus = [a for a in TINY if a not in ("--device", "cpu")]  # runs given GPUs are told --device cuda
+    proc = bench("--no-report", "--", *on_gpus, cwd=tmp_path, env={**env, "PYTHON": str(wrapper)}, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     starts = [line for line in proc.stdout.splitlines() if "] start " in line]
     assert len(starts) == 4 and starts[0].endswith("(GPU 3)") and starts[1].endswith("(GPU 5)")
     lines = (tmp_path / "placements.txt").read_text().splitlines()
+    assert [line for line in lines if line.startswith("device ")] == ["device cuda"] * 4
     events = sorted(
         (float(line.split()[1]), +1 if line.startswith("start") else -1)
         for line in lines
@@ -328,8 +335,8 @@ def test_local_runs_at_once_get_their_own_gpu_and_cores(tmp_path, d4rl_file):
     cores = sorted(os.sched_getaffinity(0))
     threads = {line.split()[2] for line in lines if line.startswith("start ") and len(line.split()) > 2}
     assert threads == {str(max(1, len(cores) // 2))}  # cores / JOBS threads each
-    placements = [line.split(" ", 1) for line in lines if not line.startswith(("start ", "end "))]
-    placements = [(gpu, set(cpus.split())) for gpu, cpus in placements if gpu]  # the scripts' own calls, not the probe
+    placements = [line.split(" ", 1) for line in lines if not line.startswith(("start ", "end ", "device "))]
+    placements = [(gpu, set(cpus.split())) for gpu, cpus in placements]
     assert {gpu for gpu, _ in placements} == {"3", "5"}
     if len(cores) >= 2:  # two runs at once: each on its half of the cores, the same half for the same GPU slot
         halves = {gpu: cpus for gpu, cpus in placements}
