@@ -345,3 +345,38 @@ def wandb_history(path) -> dict:
             items = {item.key or "/".join(item.nested_key): json.loads(item.value_json) for item in record.history.item}
             history.setdefault(items.pop("_step"), {}).update(items)
     return history
+
+
+def make_minari_hopper(dataset_id: str, num_episodes: int, max_steps: int, **metadata) -> list:
+    """A Minari dataset `dataset_id` under MINARI_DATASETS_PATH (the caller sets it): `num_episodes` Hopper-v5
+    episodes of random actions (seeds 0, 1, ...), each at most `max_steps`; returns the episodes as played, each a
+    dict of arrays (observations has one row more than the others). `metadata`: more of create_dataset_from_buffers'
+    arguments (reference scores)."""
+    import gymnasium as gym
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    env = gym.make("Hopper-v5", max_episode_steps=max_steps)
+    rng = np.random.default_rng(0)
+    episodes = []
+    for i in range(num_episodes):
+        obs, _ = env.reset(seed=i)
+        ep = {"observations": [obs], "actions": [], "rewards": [], "terminations": [], "truncations": []}
+        done = False
+        while not done:
+            action = (0.3 * rng.uniform(-1, 1, 3)).astype(np.float32)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            for key, value in zip(list(ep), (obs, action, reward, terminated, truncated)):
+                ep[key].append(value)
+            done = terminated or truncated
+        episodes.append({k: np.array(v) for k, v in ep.items()})
+    minari.create_dataset_from_buffers(
+        dataset_id,
+        [EpisodeBuffer(id=i, **ep) for i, ep in enumerate(episodes)],
+        env="Hopper-v5",
+        eval_env=gym.make("Hopper-v5", max_episode_steps=max_steps).spec,
+        algorithm_name="random",
+        data_format="hdf5",
+        **metadata,
+    )
+    return episodes

@@ -21,7 +21,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from fixtures import LIFT_ENV_ARGS_JSON, write_d4rl
+from fixtures import LIFT_ENV_ARGS_JSON, make_minari_hopper, write_d4rl
 
 import common
 from common import DatasetError
@@ -328,31 +328,10 @@ MINARI_ARRAYS = ("observations", "actions", "rewards", "terminations")
 @pytest.fixture(scope="module")
 def minari_dataset(tmp_path_factory):
     """A Minari dataset of 4 Hopper-v5 episodes of random actions (10 steps each), and its main_data.hdf5."""
-    import gymnasium as gym
-    import minari
-    from minari.data_collector import EpisodeBuffer
-
     root = tmp_path_factory.mktemp("minari")
     old = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(root)
-    env = gym.make("Hopper-v5", max_episode_steps=10)
-    rng = np.random.default_rng(0)
-    buffers = []
-    for i in range(4):
-        obs, _ = env.reset(seed=i)
-        ep = {"observations": [obs], "actions": [], "rewards": [], "terminations": [], "truncations": []}
-        done = False
-        while not done:
-            action = (0.3 * rng.uniform(-1, 1, 3)).astype(np.float32)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            for key, value in zip(list(ep), (obs, action, reward, terminated, truncated)):
-                ep[key].append(value)
-            done = terminated or truncated
-        buffers.append(EpisodeBuffer(id=i, **{k: np.array(v) for k, v in ep.items()}))
-    minari.create_dataset_from_buffers(
-        MINARI_ID, buffers, env="Hopper-v5", eval_env=gym.make("Hopper-v5", max_episode_steps=10).spec,
-        algorithm_name="random", data_format="hdf5",
-    )  # fmt: skip
+    make_minari_hopper(MINARI_ID, 4, 10)
     files = list(root.rglob("main_data.hdf5"))
     assert len(files) == 1
     yield files[0]

@@ -9,9 +9,9 @@ from pathlib import Path
 import bc
 import dt
 import fbc
-import gymnasium as gym
 import numpy as np
 import pytest
+from fixtures import make_minari_hopper
 from test_bc import tiny
 from test_dt import tiny_args
 
@@ -27,39 +27,10 @@ REF_MIN, REF_MAX = -20.0, 3234.3
 def minari_root(tmp_path_factory):
     """MINARI_DATASETS_PATH holding DATASET_ID: 40 episodes of random actions in Hopper-v5 (up to 100 steps),
     and the episodes as they were played."""
-    import minari
-    from minari.data_collector import EpisodeBuffer
-
     root = tmp_path_factory.mktemp("minari")
     old = os.environ.get("MINARI_DATASETS_PATH")
     os.environ["MINARI_DATASETS_PATH"] = str(root)
-    env = gym.make("Hopper-v5", max_episode_steps=100)
-    rng = np.random.default_rng(0)
-    episodes = []
-    for i in range(40):
-        obs, _ = env.reset(seed=i)
-        ep = {"observations": [obs], "actions": [], "rewards": [], "terminations": [], "truncations": []}
-        done = False
-        while not done:
-            action = (0.3 * rng.uniform(-1, 1, 3)).astype(np.float32)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            for key, value in zip(
-                ("observations", "actions", "rewards", "terminations", "truncations"),
-                (obs, action, reward, terminated, truncated),
-            ):
-                ep[key].append(value)
-            done = terminated or truncated
-        episodes.append({k: np.array(v) for k, v in ep.items()})
-    minari.create_dataset_from_buffers(
-        DATASET_ID,
-        [EpisodeBuffer(id=i, **ep) for i, ep in enumerate(episodes)],
-        env="Hopper-v5",
-        eval_env=gym.make("Hopper-v5", max_episode_steps=100).spec,
-        algorithm_name="random",
-        ref_min_score=REF_MIN,
-        ref_max_score=REF_MAX,
-        data_format="hdf5",
-    )
+    episodes = make_minari_hopper(DATASET_ID, 40, 100, ref_min_score=REF_MIN, ref_max_score=REF_MAX)
     yield root, episodes
     if old is None:
         del os.environ["MINARI_DATASETS_PATH"]
