@@ -17,7 +17,7 @@ from test_dt import RecordInputs, make_model, random_inputs, read_evals, tiny_ar
 import common
 
 
-def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, robomimic_dense_file, robomimic_file):
+def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file):
     with h5py.File(d4rl_file, "r") as f:
         file_rewards = f["rewards"][()]
     sparse, dense = common.load_dataset(str(d4rl_file)), common.load_dataset(str(d4rl_file), reward="dense")
@@ -27,6 +27,12 @@ def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, ro
         sparse.rewards, common.sparsify(file_rewards, sparse.traj_starts, sparse.traj_lengths)
     )
     np.testing.assert_array_equal(dense.traj_returns, sparse.traj_returns)  # the filter ranks by the same returns
+    with pytest.raises(common.DatasetError, match="--reward must be one of sparse, dense"):
+        common.load_dataset(str(d4rl_file), reward="shaped")
+
+
+@pytest.mark.slow  # its file is stepped in robosuite
+def test_robomimic_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(robomimic_dense_file, robomimic_file):
     with h5py.File(robomimic_dense_file, "r") as f:
         demos = sorted(f["data"].keys(), key=lambda d: int(d.split("_")[1]))
         file_rewards = np.concatenate([f["data"][d]["rewards"][()] for d in demos])
@@ -37,8 +43,6 @@ def test_dense_rewards_are_the_files_and_sparse_ones_are_unchanged(d4rl_file, ro
     np.testing.assert_array_equal(robo_sparse.rewards, common.load_dataset(str(robomimic_file)).rewards)
     with pytest.raises(common.DatasetError, match="every reward is 0 or 1, a sparse file"):
         common.load_dataset(str(robomimic_file), reward="dense")  # dense mode on a sparse file means nothing
-    with pytest.raises(common.DatasetError, match="--reward must be one of sparse, dense"):
-        common.load_dataset(str(d4rl_file), reward="shaped")
 
 
 class RecordRewards(gym.Wrapper):
