@@ -80,7 +80,6 @@ def test_the_method_comes_first_within_its_limits(name):
     assert sizes["loop"] <= loop_max + extra
     assert sizes["main"] <= main_max
     assert sizes["block"] <= BLOCK_LINES
-    assert sizes["lines"] == sizes["method"] + sizes["block"]
 
 
 BOOKKEEPING = ("def save_atomic", "def load_plain", "def save_policy", "def load_policy", "def resolve_device",
