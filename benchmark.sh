@@ -131,8 +131,8 @@ quick_flags() {  # algo dataset -> the quick (or cost) profile's flags for that 
     local algo="$1" dataset="$2" robosuite=0 budget evals
     is_robosuite "$dataset" && robosuite=1
     case "$algo" in
-        dt|fdt) budget="--epochs 6 --steps-per-epoch 500 --batch-size 64 --warmup-steps 500 --precision bf16"
-                [ "$PROFILE" = cost ] && budget="--epochs 2 --steps-per-epoch 25" ;;  # its cost, not its score
+        dt|fdt) budget="--epochs 6 --steps-per-epoch 500 --batch-size 64 --warmup-steps 500 --precision auto"
+                [ "$PROFILE" = cost ] && budget="--epochs 2 --steps-per-epoch 25 --precision auto" ;;  # its cost, not its score
         cql)    budget="--epochs 2 --steps-per-epoch 25" ;;  # its cost, not its score, in every quick profile
         *)      budget="--epochs 10 --steps-per-epoch 1000"
                 [ $robosuite = 1 ] && budget="--epochs 20 --steps-per-epoch 1000" ;;

@@ -576,6 +576,11 @@ class Run:
         self.wall_before = self.clock["wall_s"]
         return self.epoch + 1
 
+    def kept(self, key: str, value):
+        """`value`, or the config entry `key` of the run being resumed: a setting resolved from the machine (DT's
+        --precision auto) stays what the run began with. Older checkpoints have no config."""
+        return (self.checkpoint or {}).get("config", {}).get(key, value)
+
     def wall_s(self) -> float:  # seconds of training and evaluation, summed over resumed sessions
         return self.wall_before + time.perf_counter() - self.started
 
@@ -669,6 +674,7 @@ class Run:
             "clock": self.clock,
             "wandb_id": self.wandb_id,
             "starts": self.starts,
+            "config": self.config,  # what `kept` reads back
         }
         save_atomic(self.checkpoint_path, lambda p: torch.save(ckpt, p))
         self.lap()  # the checkpoint's time is neither training nor evaluation

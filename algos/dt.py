@@ -40,8 +40,8 @@ class Args:
     """cpu, cuda or cuda:N (default: cuda if torch sees a GPU, else cpu; --resume: the run's own)"""
     deterministic: bool = False
     """deterministic CUDA kernels: a resumed run equals an uninterrupted one on cuda too (docs/sweeps.md)"""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """bf16: autocast matmuls to bfloat16 (training and evaluation); loss, weights, optimizer stay fp32"""
+    precision: Literal["fp32", "bf16", "auto"] = "fp32"
+    """bf16: autocast matmuls to bfloat16 (loss, weights, optimizer stay fp32); auto: bf16 where the device has it"""
     epochs: int = 100
     """training epochs"""
     steps_per_epoch: int = 1000
@@ -160,14 +160,11 @@ class CausalSelfAttention(nn.Module):
 
     def forward(self, x, last_only=False):  # (B, L, C) -> (B, L, C), or (B, 1, C) for the last token only
         B, L, C = x.shape
-        q, k, v = (
-            self.qkv(x).view(B, L, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
-        )  # (B, H, L, C/H)
-        if last_only:  # the last token may attend to every token: no mask
+        q, k, v = self.qkv(x).view(B, L, 3, self.num_heads, C // self.num_heads).permute(2, 0, 3, 1, 4)
+        if last_only:  # the last token may attend to every token: no mask (q, k, v: (B, H, L, C/H))
             q = q[:, :, -1:]
-        y = F.scaled_dot_product_attention(
-            q, k, v, dropout_p=self.dropout if self.training else 0.0, is_causal=not last_only
-        )
+        dropout_p = self.dropout if self.training else 0.0
+        y = F.scaled_dot_product_attention(q, k, v, dropout_p=dropout_p, is_causal=not last_only)
         return self.resid_drop(self.proj(y.transpose(1, 2).reshape(B, q.shape[2], C)))
 
 
@@ -267,6 +264,18 @@ class DecisionTransformer(nn.Module):
 
     def action_head(self, x):  # (..., C) -> (..., act_dim), squashed into the action box
         return torch.tanh(self.predict_action(self.ln_f(x))) * self.act_scale + self.act_bias
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """--precision on this device: auto is bf16 where the hardware computes it (a GPU of compute capability 8.0 or
+    more, a CPU with AVX512-BF16 or AMX), else fp32, as emulated bf16 is many times slower (docs/speed.md)."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        native = torch.cuda.get_device_capability(device) >= (8, 0) and torch.cuda.is_bf16_supported(False)
+    else:
+        native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    return "bf16" if native else "fp32"
 
 
 def action_loss(pred, target, mask):
@@ -374,6 +383,9 @@ def main(args: Args):
     if run.summary:
         return run.summary
     device = run.device  # resumed: the device type the run began on
+    precision = run.kept("precision", resolve_precision(args.precision, device))  # resumed: the one it began with
+    if precision == "bf16" and resolve_precision("auto", device) == "fp32":
+        print(f"warning: --precision bf16 on {hardware_name(device)}, which emulates bf16: slower than fp32 here")
     targets, rtg_scale = evaluation_targets(args, data)
     obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
     obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
@@ -394,7 +406,7 @@ def main(args: Args):
         optimizer, lambda step: min((step + 1) / max(args.warmup_steps, 1), 1.0)
     )
     generator = torch.Generator(device=device).manual_seed(args.seed)
-    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.precision == "bf16")  # noqa: E731
+    autocast = lambda: torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")  # noqa: E731
     # --deterministic: the math attention kernel in training, as the fused ones' backward passes add in a varying order
     attention = (lambda: sdpa_kernel(SDPBackend.MATH)) if args.deterministic else contextlib.nullcontext
     first_epoch = run.start(  # resumed: the checkpoint's state loaded into these (dropout: torch's generator)
@@ -402,6 +414,7 @@ def main(args: Args):
         envs,
         config={
             "params": sum(p.numel() for p in model.parameters()),
+            "precision": precision,  # auto resolved
             "benchmark": data.benchmark,
             "context_len": K,
             "rtg_scale": rtg_scale,
@@ -438,7 +451,7 @@ def main(args: Args):
                     columns[f"return_mean@{target:g}"], columns[f"score@{target:g}"] = returns.mean(), scores.mean()
             run.log_eval(epoch, episodes, *results[0], columns)
         run.save_checkpoint(epoch)
-    return run.finish({"precision": args.precision, "context_len": K, "target_return": targets})
+    return run.finish({"precision": precision, "context_len": K, "target_return": targets})
 
 
 def model_of(policy: dict) -> DecisionTransformer:
@@ -822,6 +835,11 @@ class Run:
         self.wall_before = self.clock["wall_s"]
         return self.epoch + 1
 
+    def kept(self, key: str, value):
+        """`value`, or the config entry `key` of the run being resumed: a setting resolved from the machine (DT's
+        --precision auto) stays what the run began with. Older checkpoints have no config."""
+        return (self.checkpoint or {}).get("config", {}).get(key, value)
+
     def wall_s(self) -> float:  # seconds of training and evaluation, summed over resumed sessions
         return self.wall_before + time.perf_counter() - self.started
 
@@ -915,6 +933,7 @@ class Run:
             "clock": self.clock,
             "wandb_id": self.wandb_id,
             "starts": self.starts,
+            "config": self.config,  # what `kept` reads back
         }
         save_atomic(self.checkpoint_path, lambda p: torch.save(ckpt, p))
         self.lap()  # the checkpoint's time is neither training nor evaluation

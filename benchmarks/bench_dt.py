@@ -142,6 +142,7 @@ def main():
     tensors = dt.trajectory_tensors(data, 1000.0 if data.benchmark == "d4rl" else 1.0, device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
     print(f"{data.name} on {name}, batch {args.batch_size}, K {K}, torch {torch.__version__}")
+    print(f"{capability(device)}; dt.py's --precision auto picks {dt.resolve_precision('auto', device)} here")
     if not args.skip_train:
         train_speed(data, tensors, K, args, device)
     if not args.skip_eval:
@@ -154,6 +155,16 @@ def main():
         training_drift(
             dt, paths, steps=args.drift_steps, context_len=1, batch_size=args.drift_batch_size, device=args.device
         )
+
+
+def capability(device) -> str:
+    """What decides whether bf16 is native: the GPU's compute capability, or the CPU's model and vector units."""
+    if device.type == "cuda":
+        return f"{torch.cuda.get_device_name(device)}, compute capability {torch.cuda.get_device_capability(device)}"
+    return (
+        f"{dt.hardware_name(device)}, torch CPU capability {torch.backends.cpu.get_cpu_capability()}, "
+        f"AVX512-BF16 {torch.cpu._is_avx512_bf16_supported()}, AMX {torch.cpu._is_amx_tile_supported()}"
+    )
 
 
 def train_speed(data, tensors, K, args, device):

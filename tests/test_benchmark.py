@@ -145,7 +145,7 @@ def test_quick_dt_learns_and_the_cost_profile_keeps_the_cost_only_budget(tmp_pat
     assert len(quick) == 2 * 2 * 3
     for cmd in quick:  # the quick DT budget: thousands of steps at a CPU's batch (docs/sweeps.md)
         steps = int(opt_value(cmd, "--epochs")) * int(opt_value(cmd, "--steps-per-epoch"))
-        assert steps >= 1000 and opt_value(cmd, "--batch-size") == "64" and opt_value(cmd, "--precision") == "bf16"
+        assert steps >= 1000 and opt_value(cmd, "--batch-size") == "64" and opt_value(cmd, "--precision") == "auto"
     proc = bench("--profile", "cost", "--dry-run", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     cost = commands(proc.stdout)
@@ -158,6 +158,8 @@ def test_quick_dt_learns_and_the_cost_profile_keeps_the_cost_only_budget(tmp_pat
         if run_key(cmd)[0] in ("dt", "fdt", "cql"):  # 50 steps at the paper's batch: a cost, not a score
             assert int(opt_value(cmd, "--epochs")) * int(opt_value(cmd, "--steps-per-epoch")) == 50
             assert "--batch-size" not in cmd
+        if run_key(cmd)[0] in ("dt", "fdt"):  # bf16 where the machine computes it (dt.py's resolve_precision)
+            assert opt_value(cmd, "--precision") == "auto"
 
 
 def test_dry_run_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):

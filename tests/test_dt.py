@@ -4,6 +4,7 @@ windows, batched evaluation, and tiny end-to-end runs on the D4RL and robomimic 
 import csv
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -436,3 +437,90 @@ def test_fdt_is_dt_plus_the_fbc_filter():
         assert piece in fbc_src and body.count(piece) == 1
         body = body.replace(piece, "")
     assert body == dt_src.split('"""', 2)[2]
+
+
+# ---------------------------------------------------------------------------------------------
+# --precision auto: bf16 where the hardware computes it, fp32 elsewhere
+# ---------------------------------------------------------------------------------------------
+
+
+def fake_cpu(monkeypatch, avx512_bf16=False, amx=False):
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+
+
+@pytest.mark.parametrize(
+    "avx512_bf16, amx, expected", [(False, False, "fp32"), (True, False, "bf16"), (False, True, "bf16")]
+)
+def test_auto_precision_on_the_cpu_is_bf16_only_where_it_is_native(monkeypatch, avx512_bf16, amx, expected):
+    fake_cpu(monkeypatch, avx512_bf16, amx)
+    cpu = torch.device("cpu")
+    assert dt.resolve_precision("auto", cpu) == expected
+    assert dt.resolve_precision("fp32", cpu) == "fp32" and dt.resolve_precision("bf16", cpu) == "bf16"  # as forced
+
+
+@pytest.mark.parametrize(
+    "capability, supported, expected",
+    [
+        ((7, 0), True, "fp32"),
+        ((7, 5), False, "fp32"),
+        ((8, 0), True, "bf16"),
+        ((9, 0), True, "bf16"),
+        ((8, 6), False, "fp32"),
+    ],
+)
+def test_auto_precision_on_a_gpu_needs_compute_capability_8(monkeypatch, capability, supported, expected):
+    """V100 (7.0) and T4 (7.5) emulate bf16; A100 (8.0) and H100 (9.0) compute it (faked: no GPU here)."""
+    cuda = torch.device("cuda")
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
+    asked = []
+    monkeypatch.setattr(
+        torch.cuda, "is_bf16_supported", lambda including_emulation=True: asked.append(including_emulation) or supported
+    )
+    fake_cpu(monkeypatch, avx512_bf16=True, amx=True)  # the host's CPU does not decide a GPU's precision
+    assert dt.resolve_precision("auto", cuda) == expected
+    assert asked in ([], [False])  # emulation never counts as support
+
+
+def test_a_resumed_run_keeps_the_precision_it_began_with(monkeypatch, d4rl_file, tmp_path, capsys):
+    """Begun where auto is bf16, resumed on a machine where auto would be fp32: it goes on in bf16."""
+    fake_cpu(monkeypatch, amx=True)
+    save_checkpoint = dt.Run.save_checkpoint
+
+    def stop_after_the_first_epoch(run, epoch):  # as a stop signal would, once the epoch's checkpoint is written
+        save_checkpoint(run, epoch)
+        raise dt.Stopped("SIGUSR1")
+
+    monkeypatch.setattr(dt.Run, "save_checkpoint", stop_after_the_first_epoch)
+    with pytest.raises(dt.Stopped):
+        dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", precision="auto"))
+    monkeypatch.setattr(dt.Run, "save_checkpoint", save_checkpoint)
+    config = lambda: json.loads((tmp_path / "run" / "config.json").read_text())  # noqa: E731
+    assert config()["precision"] == "bf16"
+    fake_cpu(monkeypatch)  # the other machine
+    capsys.readouterr()
+    summary = dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", precision="auto", resume=True))
+    assert "after epoch 1" in capsys.readouterr().out  # resumed, not begun again
+    assert config()["precision"] == "bf16" and summary["precision"] == "bf16"
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_forced_bf16_where_it_is_emulated_warns_and_runs(monkeypatch, d4rl_file, tmp_path, capsys, native):
+    fake_cpu(monkeypatch, amx=native)
+    summary = dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", precision="bf16", epochs=1, steps_per_epoch=1))
+    warnings = [line for line in capsys.readouterr().out.splitlines() if line.startswith("warning:")]
+    assert summary["precision"] == "bf16"
+    if native:
+        assert warnings == []
+    else:
+        (line,) = warnings
+        assert "--precision bf16" in line and "emulates bf16" in line and dt.hardware_name(torch.device("cpu")) in line
+
+
+def test_auto_where_bf16_is_emulated_trains_as_fp32_bit_for_bit(monkeypatch, uninterrupted, d4rl_file, tmp_path):
+    fake_cpu(monkeypatch)
+    dt.main(replace(short_run(dt, d4rl_file, tmp_path / "run"), precision="auto"))
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["precision"] == "fp32"
+    assert read_evals(tmp_path / "run") == read_evals(uninterrupted(dt))  # the fp32 run's
+    for key, value in weights(uninterrupted(dt)).items():
+        assert torch.equal(weights(tmp_path / "run")[key], value), key
