@@ -388,7 +388,7 @@ def main(args: Args):
         print(f"warning: --precision bf16 on {hardware_name(device)}, which emulates bf16: slower than fp32 here")
     targets, rtg_scale = evaluation_targets(args, data)
     obs_mean = data.observations.mean(0) if args.normalize_states else np.zeros(data.obs_dim)
-    obs_std = data.observations.std(0) + 1e-3 if args.normalize_states else np.ones(data.obs_dim)
+    obs_std = data.observations.std(0) + 1e-6 if args.normalize_states else np.ones(data.obs_dim)  # as kzl's DT
     print(f"{data.name}: {data.num_trajectories} trajectories, {len(data.observations)} transitions")
     rtg, observations, actions, timesteps, traj_end = trajectory_tensors(data, rtg_scale, device)
 

@@ -39,7 +39,7 @@ def provenance_markdown(runs_arg: str, runs: list[Run], ablation_runs: list[Run]
     """The table at the top of the report: which runs it is made of (the runs folder as given on the
     command line), their seeds, data files (by name), budgets and hardware, all read from the runs'
     config.json, so a page of results needs no hand-written label. A budget is as the runs ran it,
-    gradient steps × batch (× K), with their evaluation episodes."""
+    gradient steps × batch (× K), with their evaluation episodes and, for DT, the precision it resolved to."""
     every = runs + ablation_runs
     finished = sum(r.finished for r in runs)
     rows = [("runs folder", f"`{runs_arg}`")]
@@ -64,9 +64,11 @@ def provenance_markdown(runs_arg: str, runs: list[Run], ablation_runs: list[Run]
             if (b := run_budget(r))
         }
         evaluations = sorted({e for r in mine if (e := evaluation_text(r.config))})
+        precisions = sorted({r.config["precision"] for r in mine if "precision" in r.config})  # DT's, auto resolved
         parts = [
             " or ".join(text for _, text in sorted(budgets.items())) or "steps and batch not recorded",
             " or ".join(evaluations) or "evaluation episodes not recorded",
+            *([" or ".join(precisions)] if precisions else []),
         ]
         rows.append((f"budget, {a.upper()}", "; ".join(parts)))
     hardware = {}

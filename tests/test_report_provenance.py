@@ -64,6 +64,7 @@ def sweep(tmp_path):
         batch_size=64,
         context_len=20,
         benchmark="d4rl",
+        precision="fp32",  # what --precision auto resolved to
     )
     unfinished = make_run(root, "fbc", "hopper_medium", 2, 0.0, finished=False, dataset_arg="/data/hopper_medium.hdf5")
     edit(unfinished, "config.json", batch_size=100, eval_episodes=10, final_eval_episodes=20)
@@ -83,7 +84,7 @@ def test_the_provenance_names_runs_seeds_data_budgets_and_evaluations(sweep, tmp
         "data, D4RL": "`hopper_medium.hdf5`, `hopper_medium_replay.hdf5`",  # a file by its name, not its folder
         "data, robomimic": "`lift_mg_like.hdf5`",
         "budget, BC": "2,000 steps × 100; 10 episodes an evaluation, 20 at the end",
-        "budget, DT": "2,000 steps × 64 × K 20; 10 episodes an evaluation, 20 at the end",
+        "budget, DT": "2,000 steps × 64 × K 20; 10 episodes an evaluation, 20 at the end; fp32",
         "budget, FBC": "2,000 steps × 100 or 4,000 steps × 100; "
         "10 episodes an evaluation, 20 at the end or 5 episodes an evaluation, 50 at the end",
         "hardware": "not recorded",
