@@ -78,7 +78,7 @@ def build(data, kind, device, config=None):
         c["max_ep_len"],
         c["last_timestep"],
         data.observations.mean(0),
-        data.observations.std(0) + 1e-3,
+        data.observations.std(0) + 1e-6,  # as dt.py
         -np.ones(data.act_dim, dtype=np.float32),
         np.ones(data.act_dim, dtype=np.float32),
     )
