@@ -58,6 +58,8 @@
 #                                one line counts the runs found, re-evaluated and skipped, and why; finding
 #                                no finished run is an error that names the folders looked for
 #             --dry-run          print the commands that would run, run nothing
+#             --estimate         run nothing: measure what the runs cost here (a table, the sweep's wall-clock, with
+#                                slurm each task's --time) into $RESULTS/estimate.json; a sweep then prints its ETA
 #             --no-report        do not run report.py at the end
 #   Everything after `--` is passed to every script, after the profile's flags (so it overrides its
 #   budget), except what a run folder's name says (--reward, --top-percent, --context-len,
@@ -149,7 +151,7 @@ quick_flags() {  # algo dataset -> the quick (or cost) profile's flags for that 
 usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
 die() { echo "benchmark.sh: $*" >&2; exit 2; }
 
-DRY_RUN=0 REPORT=1 EXTRA=()
+DRY_RUN=0 REPORT=1 ESTIMATE=0 EXTRA=()
 STOPPED_EXIT=75  # what a script exits with when a signal stopped it (algos/*.py): resume, not failure
 while [ $# -gt 0 ]; do
     case "$1" in
@@ -167,6 +169,7 @@ while [ $# -gt 0 ]; do
         --quick)     PROFILE=quick; shift ;;
         --reevaluate-best) REEVALUATE_BEST=1; shift ;;
         --dry-run)   DRY_RUN=1; shift ;;
+        --estimate)  ESTIMATE=1; shift ;;
         --no-report) REPORT=0; shift ;;
         -h|--help)   usage; exit 0 ;;
         --)          shift; EXTRA=("$@"); break ;;
@@ -206,7 +209,8 @@ if [ "$QUICK" = 1 ]; then SEEDS="${SEEDS:-$QUICK_SEEDS}"; else SEEDS="${SEEDS:-0
 LAUNCHER="${LAUNCHER:-local}"
 REEVALUATE_BEST="${REEVALUATE_BEST:-0}"
 [ "$REEVALUATE_BEST" = 1 ] && [ "$LAUNCHER" = slurm ] && die "--reevaluate-best runs on this machine: leave --launcher slurm out"
-RUNS_PER_GPU="${RUNS_PER_GPU:-1}"
+[ "$ESTIMATE" = 1 ] && { [ "$DRY_RUN" = 1 ] || [ "$REEVALUATE_BEST" = 1 ]; } && die "--estimate measures the sweep and runs none of it: leave out --dry-run and --reevaluate-best"
+PER_GPU_GIVEN="${RUNS_PER_GPU:-}${JOBS:-}" RUNS_PER_GPU="${RUNS_PER_GPU:-1}"
 [[ "$RUNS_PER_GPU" =~ ^[1-9][0-9]*$ ]] || die "RUNS_PER_GPU must be a positive integer, got '$RUNS_PER_GPU'"
 DEVICE=""  # the --device after -- (the last one, which the scripts keep), if any
 for i in ${EXTRA[@]+"${!EXTRA[@]}"}; do
@@ -272,7 +276,7 @@ case "$LAUNCHER" in
            JOBS="${JOBS:-1}" ;;
     slurm) JOBS="${JOBS:-0}"  # 0: no cap on the array's tasks at once
            [[ "$JOBS" =~ ^[0-9]+$ ]] || die "JOBS must be a non-negative integer, got '$JOBS'"
-           [ "$DRY_RUN" = 1 ] || command -v sbatch > /dev/null || die "--launcher slurm: no sbatch on PATH (run it on a SLURM login node)" ;;
+           [ "$DRY_RUN$ESTIMATE" != 00 ] || command -v sbatch > /dev/null || die "--launcher slurm: no sbatch on PATH (run it on a SLURM login node)" ;;
     *) die "unknown launcher '$LAUNCHER' (local or slurm)" ;;
 esac
 case "$PROFILE" in  # a budget's runs have folders of their own: a paper sweep never skips a quick run as its own
@@ -531,6 +535,7 @@ submit_slurm() {  # the run list as one sbatch array, less the runs an earlier s
     echo "watch: squeue -j $jobid; sacct -j $jobid; each run's log.txt"
 }
 
+[ "$ESTIMATE" = 1 ] && exec "$PYTHON" "$HERE/benchmarks/estimate.py" --python "$PYTHON" --results "$RESULTS" --profile "$PROFILE" --launcher "$LAUNCHER" --jobs "$JOBS" --gpus="${GPU_LIST[*]}" --per-gpu-given="$PER_GPU_GIVEN" --sbatch-args="${SBATCH_ARGS:-}" --skipped "$skipped" ${RUN_CMDS[@]+"${RUN_CMDS[@]}"}
 if [ "$LAUNCHER" = slurm ]; then
     submit_slurm
     exit
@@ -594,7 +599,8 @@ run_one() {  # index slot: run RUN_CMDS[index] on the slot's cores and GPU; its 
     run_in_dir "${RUN_DIRS[$i]}" "${RUN_CMDS[$i]}"
     rc=$?
     echo "$rc" > "$STATUS_DIR/$i"
-    echo "[$(date '+%T')] done ($rc) ${RUN_DIRS[$i]}"
+    "$PYTHON" -c 'import sys; sys.path.insert(0, sys.argv[1]); from reporting.cost import eta_main; eta_main(sys.argv[2:])' \
+        "$HERE" "$STATUS_DIR" "$sweep_start" "$JOBS" "$RESULTS/estimate.json" "$i" -- "${RUN_DIRS[@]}" || echo "[$(date '+%T')] done ($rc) ${RUN_DIRS[$i]}"
     return "$rc"
 }
 

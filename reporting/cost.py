@@ -1,8 +1,15 @@
 """The cost table (parameters, seconds and steps per second, as ratios to FBC), cost.csv's rows, and what
-each method reached in the training time of the fastest."""
+each method reached in the training time of the fastest; a sweep's projected cost (benchmark.sh --estimate's
+table, estimate.json, SLURM's --time, from benchmarks/estimate.py's measurements) and a running sweep's ETA line."""
 
 from __future__ import annotations
 
+import datetime
+import json
+import os
+import re
+import time
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -134,3 +141,255 @@ def cost_markdown(rows, reference="fbc") -> str:
         ),
     ]
     return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# A sweep's projected cost (benchmark.sh --estimate, from benchmarks/estimate.py's measurements) and a running
+# sweep's ETA line
+# ---------------------------------------------------------------------------------------------------------------------
+
+SLURM_DEFAULT_TIME = "12:00:00"  # benchmark.sh's task default
+SLURM_SIGNAL_LEAD_S = 180  # --signal=B:USR1@180: a task stops this long before its limit
+SLURM_REQUEUE_HOLD_S = 120  # SLURM holds a requeued job about this long before it may start again
+SLURM_TIME_MARGIN = 0.5  # --time asks for the projection + this share: another node, other load
+
+
+def projected_run(m: dict) -> dict:
+    """One run's seconds from a measurement and its budget (m["budget"]): start-up, training (the warm-up's
+    excess + every step at the steady rate), each training evaluation (every eval_every epochs before the last)
+    and the final one."""
+    b = m["budget"]
+    steps = b["epochs"] * b["steps_per_epoch"]
+    evaluations = sum(1 for epoch in range(1, b["epochs"]) if epoch % b["eval_every"] == 0)
+    train = m["warmup_extra_s"] + steps / m["grad_steps_per_s"]
+    total = m["load_s"] + train + evaluations * m["eval_s"] + m["final_eval_s"]
+    return {"train_s": train, "evaluations": evaluations, "epoch_s": b["steps_per_epoch"] / m["grad_steps_per_s"],
+            "total_s": total}  # fmt: skip
+
+
+def wall_clock(seconds: list[float], at_once: int, busy: list[float] = ()) -> float:
+    """When the last of `seconds` ends, run in list order, each taking the first of `at_once` slots to free
+    (benchmark.sh's pool); `busy`: what the slots' runs have left now."""
+    slots = sorted([*busy, *[0.0] * max(at_once - len(busy), 0)])[: max(at_once, len(busy))]
+    for s in seconds:
+        slots[0] += s
+        slots.sort()
+    return max(slots, default=0.0)
+
+
+def parse_slurm_time(value: str) -> float:
+    """Seconds of a SLURM time ("minutes", "minutes:seconds", "hours:minutes:seconds", "days-hours",
+    "days-hours:minutes", "days-hours:minutes:seconds"); inf for "UNLIMITED" / "INFINITE"."""
+    if value.upper() in ("UNLIMITED", "INFINITE"):
+        return float("inf")
+    days, _, rest = value.rpartition("-")
+    parts = [float(p) for p in rest.split(":")]
+    if days:
+        h, m, s = (parts + [0, 0])[:3]
+        return float(days) * 86400 + h * 3600 + m * 60 + s
+    scale = {1: (60,), 2: (60, 1), 3: (3600, 60, 1)}[len(parts)]
+    return sum(p * k for p, k in zip(parts, scale))
+
+
+def slurm_time(seconds: float) -> str:
+    """A --time value for `seconds`, rounded up to 5 minutes: H:MM:SS, or D-HH:MM:SS from a day on."""
+    minutes = -(-int(seconds) // 300) * 5
+    days, minutes = divmod(minutes, 1440)
+    return (f"{days}-{minutes // 60:02d}" if days else f"{minutes // 60}") + f":{minutes % 60:02d}:00"
+
+
+def requeues(run_s: float, limit_s: float, start_s: float, epoch_s: float) -> float:
+    """How often a run of `run_s` seconds stops at a task limit of `limit_s` and goes back in the queue: each
+    session ends SLURM_SIGNAL_LEAD_S early, and each later one starts up again and redoes up to one epoch."""
+    first = limit_s - SLURM_SIGNAL_LEAD_S
+    if run_s <= first:
+        return 0
+    later = first - start_s - epoch_s
+    return float("inf") if later <= 0 else -(-(run_s - first) // later)
+
+
+def hours(seconds: float) -> str:
+    h = seconds / 3600
+    return f"{h:.0f}" if h >= 10 else f"{h:.1f}" if h >= 0.1 else f"{h:.2f}"
+
+
+def duration(seconds: float) -> str:
+    """3 min, 2.4 h, 3.1 days."""
+    if seconds < 5400:
+        return f"{max(seconds / 60, 0.1):.2g} min" if seconds < 600 else f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h" if seconds < 3 * 86400 else f"{seconds / 86400:.1f} days"
+
+
+def sweep_estimate(rows, groups, measured, plans, launcher, jobs, gpus, machine, profile, skipped, time_limit) -> dict:
+    """estimate.json: per plan (runs at once) the sweep's run-hours and wall-clock; for the plan that ends soonest
+    (the only one unless RUNS_PER_GPU is being chosen) a row per algorithm x dataset x setting, each run's
+    projected seconds, and with SLURM each task's --time and requeues."""
+    summary = {}
+    for plan, (at_once, threads) in plans.items():
+        seconds = [projected_run(measured[plan][row["key"]])["total_s"] for row in rows]
+        if launcher == "slurm":
+            wall = wall_clock(seconds, jobs) if jobs > 0 else max(seconds)
+        else:
+            wall = wall_clock(seconds, at_once)
+        summary[str(plan)] = {"at_once": at_once if launcher != "slurm" else jobs, "threads": threads,
+                              "run_hours": sum(seconds) / 3600, "wall_s": wall,
+                              "gpu_hours": wall * len(gpus) / 3600 if gpus else None}  # fmt: skip
+    chosen = min(plans, key=lambda p: summary[str(p)]["wall_s"])
+    found = measured[chosen]
+    limit_s = parse_slurm_time(time_limit)
+    table, runs = {}, {}
+    for row in rows:
+        m = found[row["key"]]
+        p = projected_run(m)
+        runs[row["run_dir"]] = p["total_s"]
+        cell = table.setdefault((row["algo"], row["dataset"], row["setting"]), {
+            "algo": row["algo"], "dataset": row["dataset"], "setting": row["setting"],
+            "measured_as": None if groups[row["key"]][0]["algo"] == row["algo"] and m["dataset"] == row["dataset"]
+            else f"{groups[row['key']][0]['algo']} on {m['dataset']}",
+            "grad_steps_per_s": m["grad_steps_per_s"], "eval_s": m["eval_s"], "evaluations": p["evaluations"],
+            "final_eval_s": m["final_eval_s"], "load_s": m["load_s"], "train_s": p["train_s"],
+            "hours_per_run": p["total_s"] / 3600, "runs": 0, "run_hours": 0.0,
+        })  # fmt: skip
+        cell["runs"] += 1
+        cell["run_hours"] += p["total_s"] / 3600
+        if launcher == "slurm":
+            cell["requeues"] = requeues(p["total_s"], limit_s, m["load_s"], p["epoch_s"])
+    estimate = {
+        "machine": machine,
+        "gpus": gpus,
+        "profile": profile,
+        "launcher": launcher,
+        "finished": skipped,
+        "plans": summary,
+        "chosen": str(chosen),
+        "runs_per_gpu": chosen if isinstance(chosen, int) else None,
+        "sweep": {"runs": len(rows), **summary[str(chosen)]},
+        "rows": list(table.values()),
+        "runs": runs,
+        "measurements": [{"run": groups[key][0]["run_dir"], **m} for key, m in found.items()],
+        "episodes": "each episode bounded by its full length (D4RL 1000 steps, robomimic its horizon)",
+    }
+    if launcher == "slurm":
+        longest = max(runs.values())
+        estimate["slurm"] = {"time_needed": slurm_time(longest * (1 + SLURM_TIME_MARGIN) + SLURM_SIGNAL_LEAD_S),
+                             "longest_task_s": longest, "margin": SLURM_TIME_MARGIN, "time_limit": time_limit,
+                             "requeues": max(r["requeues"] for r in table.values())}  # fmt: skip
+    return estimate
+
+
+def estimate_text(e: dict) -> str:
+    """What benchmark.sh --estimate prints: the table, which runs were measured, the sweep line, and the choice of
+    RUNS_PER_GPU or the SLURM --time where they apply."""
+    slurm = e["launcher"] == "slurm"
+    head = ["run", "grad steps/s", "s / eval", "s final eval", "start-up s", "h / run", "runs", "run-hours"]
+    lines = [head + (["requeues"] if slurm else [])]
+    for r in e["rows"]:
+        name = " ".join(x for x in (r["algo"].upper(), r["dataset"], r["setting"]) if x)
+        evals = f"{r['eval_s']:.1f} ×{r['evaluations']}" if r["evaluations"] else "—"
+        cells = [name + (" *" if r["measured_as"] else ""), f"{r['grad_steps_per_s']:.3g}", evals,
+                 f"{r['final_eval_s']:.1f}", f"{r['load_s']:.1f}", f"{r['hours_per_run']:.3g}", str(r["runs"]),
+                 f"{r['run_hours']:.3g}"]  # fmt: skip
+        lines.append(cells + ([f"{r['requeues']:g}"] if slurm else []))
+    widths = [max(len(row[i]) for row in lines) for i in range(len(lines[0]))]
+    table = ["| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |" for row in lines]
+    table.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    measured = "; ".join(f"{m['script']} on {m['dataset']} ({Path(m['run']).name})" for m in e["measurements"])
+    s = e["sweep"]
+    where = f"{s['at_once']} at once here" if not slurm else (
+        f"at most {s['at_once']} tasks at once" if s["at_once"] else "every task at once")  # fmt: skip
+    out = table + [
+        f"Measured on {e['machine']}" + (f" with GPUs {' '.join(e['gpus'])}" if e["gpus"] else "") + f": {measured}."
+        " Rows marked * take the measurement of their algorithm (FBC: BC's, FDT: DT's, the same networks and"
+        " budgets plus a filter) on a dataset of the same env family. Evaluation: each episode bounded by its full"
+        " length (1000 steps on D4RL, the horizon on robomimic), as an untrained policy falls early.",
+        f"sweep: {s['runs']} runs ({e['finished']} finished already), {hours(s['run_hours'] * 3600)} run-hours, "
+        f"about {duration(s['wall_s'])} wall-clock with {where} (profile {e['profile']})",
+    ]
+    if e["runs_per_gpu"] is not None:
+        tries = ", ".join(f"RUNS_PER_GPU={p}: {v['at_once']} at once, {duration(v['wall_s'])}"
+                          for p, v in e["plans"].items())  # fmt: skip
+        out.append(f"{tries}; RUNS_PER_GPU={e['runs_per_gpu']} ends the sweep soonest "
+                   f"({s['gpu_hours']:.3g} GPU-hours on {len(e['gpus'])} GPU(s))")  # fmt: skip
+    if slurm:
+        sl = e["slurm"]
+        out.append(
+            f"slurm: each task needs --time={sl['time_needed']} (its longest run, {duration(sl['longest_task_s'])}, "
+            f"+{sl['margin']:.0%} for another node and load, + the {SLURM_SIGNAL_LEAD_S} s of --signal=B:USR1@"
+            f"{SLURM_SIGNAL_LEAD_S}); with --time={sl['time_limit']} "
+            + (
+                "no run requeues"
+                if sl["requeues"] == 0
+                else f"a run requeues up to {sl['requeues']:g} time(s) (each: a ~2-minute hold, its start-up, up to "
+                "one epoch again)"
+            )
+        )
+    return "\n".join(out)
+
+
+def session_start(run_dir: str) -> Optional[float]:
+    """When the latest session of a run began: the time in the last `=== <date> <host>: <command>` line of its
+    log.txt (benchmark.sh's run_in_dir writes one per start), in seconds since the epoch."""
+    try:
+        text = (Path(run_dir) / "log.txt").read_text(errors="replace")
+    except OSError:
+        return None
+    found = re.findall(r"^=== (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) ", text, re.M)
+    return time.mktime(time.strptime(found[-1], "%Y-%m-%d %H:%M:%S")) if found else None
+
+
+def clock_time(end: float, now: float) -> str:
+    """09:40, tomorrow 09:40, Mon 09:40 or Mon 03 Mar 09:40, as far as `end` is from `now`."""
+    days = (datetime.date.fromtimestamp(end) - datetime.date.fromtimestamp(now)).days
+    fmt = "%H:%M" if days == 0 else "tomorrow %H:%M" if days == 1 else "%a %H:%M" if days < 7 else "%a %d %b %H:%M"
+    return time.strftime(fmt, time.localtime(end))
+
+
+def eta_line(status_dir: Path, since: float, at_once: int, estimate: Path, index: int, run_dirs, now: float) -> str:
+    """benchmark.sh's line after run `index` ends: the runs done of the total, the run-hours left and when the
+    last run ends with `at_once` runs at once. A run's time to go comes from estimate.json, scaled by what the
+    finished runs took against their projection; without one, from the finished runs of its algorithm (else of
+    all). A run is done when its status file is in `status_dir`, running when its log began at `since` or later."""
+    try:
+        projected = {os.path.abspath(k): v for k, v in json.loads(estimate.read_text())["runs"].items()}
+    except (OSError, ValueError, KeyError, AttributeError):
+        projected = {}
+    done, finished, running, queued = 0, [], [], []
+    for i, run_dir in enumerate(run_dirs):
+        began, status = session_start(run_dir), status_dir / str(i)
+        if status.exists():
+            done += 1
+            if status.read_text().strip() == "0" and began is not None:
+                finished.append((run_dir, status.stat().st_mtime - began))
+        elif began is not None and began >= since:
+            running.append((run_dir, now - began))
+        else:
+            queued.append(run_dir)
+    with_projection = [(projected[os.path.abspath(d)], s) for d, s in finished if os.path.abspath(d) in projected]
+    scale = sum(s for _, s in with_projection) / sum(p for p, _ in with_projection) if with_projection else 1.0
+
+    def to_take(run_dir: str) -> Optional[float]:
+        if os.path.abspath(run_dir) in projected:
+            return projected[os.path.abspath(run_dir)] * scale
+        algo = Path(run_dir).name.split("__")[0]
+        same = [s for d, s in finished if Path(d).name.split("__")[0] == algo] or [s for _, s in finished]
+        return float(np.mean(same)) if same else None
+
+    head = f"[{time.strftime('%H:%M:%S', time.localtime(now))}] done {done}/{len(run_dirs)}"
+    status = (status_dir / str(index)).read_text().strip() if (status_dir / str(index)).exists() else "?"
+    tail = f"; {run_dirs[index]} exit {status}"
+    if done == len(run_dirs):
+        return head + tail
+    busy = [to_take(d) for d, _ in running]
+    later = [to_take(d) for d in queued]
+    if None in busy or None in later:
+        return head + f", ETA after a run of each algorithm has finished ({at_once} at once)" + tail
+    busy = [max(t - elapsed, 0.0) for t, (_, elapsed) in zip(busy, running)]
+    left = sum(busy) + sum(later)
+    end = now + wall_clock(later, at_once, busy)
+    return head + f", {hours(left)} run-hours left, ETA {clock_time(end, now)} ({at_once} at once)" + tail
+
+
+def eta_main(argv: list[str]) -> None:
+    """benchmark.sh's call after each run: STATUS_DIR SINCE JOBS ESTIMATE_JSON INDEX -- RUN_DIR..."""
+    status_dir, since, at_once, estimate, index, _, *run_dirs = argv
+    print(eta_line(Path(status_dir), float(since), int(at_once), Path(estimate), int(index), run_dirs, time.time()))
