@@ -23,6 +23,9 @@
   CUDA_VISIBLE_DEVICES, an `nvidia-smi` that finds no GPU first on PATH, and torch (where imported) seeing none.
 - `path_without_nvidia_smi`: a PATH on which no `nvidia-smi` is found at all. Session-scoped.
 
+The tools of the environment that runs the tests (ruff, mkdocs, pip, the `python` that benchmark.sh starts) come
+first on PATH for the whole session, as in an activated venv: `.venv/bin/python -m pytest` passes without one.
+
 The file builders (`write_d4rl`, `write_robomimic`, ...) live in tests/fixtures.py.
 """
 
@@ -64,6 +67,8 @@ NO_GPU_SMI = "#!/bin/sh\necho 'No devices were found'\nexit 6\n"  # nvidia-smi w
 
 
 def pytest_configure(config):
+    # sys.executable's folder, unresolved: a venv's bin/python is a link to the interpreter it was made from
+    os.environ["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
     config.addinivalue_line("markers", "gpu: about GPUs: sets the GPUs it sees itself (the no_gpus fixture stays out)")
 
 

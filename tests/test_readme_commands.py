@@ -354,6 +354,16 @@ def test_each_command_does_what_its_page_says(command, clone):
     CHECKS[command](clone)
 
 
+@pytest.mark.slow  # a pytest of its own
+def test_the_tools_are_found_without_an_activated_venv():
+    """`.venv/bin/python -m pytest` from a shell that never activated the venv (PATH the system's folders only):
+    the ruff commands find the environment's ruff, beside the interpreter (conftest.py puts it first on PATH)."""
+    env = {"HOME": str(Path.home()), "PATH": "/usr/bin:/bin"}
+    command = [sys.executable, "-m", "pytest", __file__, "-k", "ruff", "-n", "0", "-q", "-p", "no:cacheprovider"]
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "2 passed" in done.stdout, done.stdout[-3000:]
+
+
 @pytest.mark.slow  # two reports at 10,000 bootstrap repetitions, with curves
 def test_the_report_again_is_the_sweeps_own_report(clone):
     """README's "the same for the quick profile's": report.py on the sweep's runs folder writes the bytes the sweep's
