@@ -357,7 +357,7 @@ run_in_dir() {  # dir command: run it with its output appended to dir/log.txt, a
 
 # The run list: the command of each run still to do (run_in_dir adds --resume when it starts), or with
 # --reevaluate-best the evaluation of each finished run's policy_best.pt still to do
-declare -a RUN_DIRS=() RUN_CMDS=() NO_POLICY=()
+declare -a RUN_DIRS=() RUN_CMDS=() NO_POLICY=() SKIPS=()  # SKIPS: --reevaluate-best's skip lines
 skipped=0 looked=0 unfinished=0 reevaluated=0  # the last three: --reevaluate-best's count line
 for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has every method on its first seeds
     for d in "${DATASET_LIST[@]}"; do
@@ -369,13 +369,13 @@ for seed in "${SEED_LIST[@]}"; do  # seed-major: a sweep stopped early still has
                 if [ "$REEVALUATE_BEST" = 1 ]; then
                     looked=$((looked + 1)) && [ "$looked" = 1 ] && first_dir="$run_dir"
                     if [ ! -f "$run_dir/summary.json" ]; then
-                        echo "# skip $run_dir (not finished: no summary.json)"
+                        SKIPS+=("# skip $run_dir (not finished: no summary.json)")
                         unfinished=$((unfinished + 1))
                     elif [ ! -f "$run_dir/policy_best.pt" ]; then
-                        echo "# skip $run_dir (no policy_best.pt: a run from before policy files)"
+                        SKIPS+=("# skip $run_dir (no policy_best.pt: a run from before policy files)")
                         NO_POLICY+=("$run_dir")
                     elif grep -qs '^  "episodes": 100,$' "$run_dir"/evaluate_policy_best_*.json; then
-                        echo "# skip $run_dir (re-evaluated already: $(grep -ls '^  "episodes": 100,$' "$run_dir"/evaluate_policy_best_*.json | head -n 1))"
+                        SKIPS+=("# skip $run_dir (re-evaluated already: $(grep -ls '^  "episodes": 100,$' "$run_dir"/evaluate_policy_best_*.json | head -n 1))")
                         reevaluated=$((reevaluated + 1))
                     else
                         cmd=("$PYTHON" "$HERE/algos/$algo.py" --evaluate "$run_dir/policy_best.pt" --eval-episodes 100)
@@ -415,6 +415,7 @@ if [ "$REEVALUATE_BEST" = 1 ] && [ "$looked" = "$unfinished" ]; then
         "($first_dir, ... from ALGOS=\"${ALGO_LIST[*]}\", DATASETS=\"${DATASET_LIST[*]}\", SEEDS=\"${SEED_LIST[*]}\")" \
         "holds a summary.json; give the sweep's own RUNS, ALGOS and DATASETS (a file's runs are named by its stem)"
 fi
+[ ${#SKIPS[@]} = 0 ] || printf '%s\n' "${SKIPS[@]:0:10}" ${SKIPS[10]+"# ... and $((${#SKIPS[@]} - 10)) more"}
 
 squote() { printf "'%s'" "${1//\'/\'\\\'\'}"; }  # one word, quoted for bash
 

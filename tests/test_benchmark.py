@@ -178,6 +178,36 @@ def test_dry_run_skips_finished_runs_and_resumes_interrupted_ones(tmp_path):
     assert "# 3 to run, 1 finished" in proc.stdout
 
 
+def test_reevaluate_best_lists_at_most_ten_skipped_runs_and_none_where_it_finds_nothing(tmp_path):
+    runs = tmp_path / "runs"
+    look = ("--reevaluate-best", "--dry-run", "--algos", "bc fbc", "--datasets", "hopper-medium", "--seeds", "0 1 2 3")
+    nothing = bench(*look, "--runs", str(runs), cwd=tmp_path)
+    assert nothing.returncode == 2 and nothing.stdout == ""
+    (line,) = nothing.stderr.splitlines()  # the count of the folders looked for, not one line each
+    assert "found no finished run in " in line and "none of the 8 run folders it looked for" in line
+
+    def finish(name):
+        (runs / name).mkdir(parents=True)
+        for file in ("summary.json", "policy_best.pt"):
+            (runs / name / file).write_text("")
+
+    for seed in range(4):  # bc on each seed
+        finish(f"bc__hopper-medium__s{seed}")
+    (runs / "fbc__hopper-medium__s0").mkdir(parents=True)
+    under_ten = bench(*look, "--runs", str(runs), cwd=tmp_path)
+    assert under_ten.returncode == 0, under_ten.stderr
+    skips = [line for line in under_ten.stdout.splitlines() if line.startswith("# skip")]
+    assert skips == [f"# skip {runs}/fbc__hopper-medium__s{seed} (not finished: no summary.json)" for seed in range(4)]
+    assert "more" not in under_ten.stdout and len(commands(under_ten.stdout)) == 4
+
+    many = bench(*look, "--algos", "bc fbc cql dt", "--seeds", "0 1 2 3 4 5", "--runs", str(runs), cwd=tmp_path)
+    skips = [line for line in many.stdout.splitlines() if line.startswith("# skip") or line.startswith("# ...")]
+    assert skips[:2] == [f"# skip {runs}/fbc__hopper-medium__s0 (not finished: no summary.json)",
+                         f"# skip {runs}/cql__hopper-medium__s0 (not finished: no summary.json)"]  # fmt: skip
+    assert len(skips) == 11 and skips[10] == "# ... and 10 more"  # 24 looked for, 4 finished
+    assert "24 runs looked for" in many.stdout and "20 skipped (20 not finished" in many.stdout
+
+
 @pytest.mark.parametrize(
     "args, message",
     [
