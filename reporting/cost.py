@@ -214,9 +214,11 @@ def hours(seconds: float) -> str:
 
 
 def duration(seconds: float) -> str:
-    """3 min, 2.4 h, 3.1 days."""
+    """50 s, 3.5 min, 2.4 h, 3.1 days."""
+    if seconds < 120:
+        return f"{seconds:.0f} s"
     if seconds < 5400:
-        return f"{max(seconds / 60, 0.1):.2g} min" if seconds < 600 else f"{seconds / 60:.0f} min"
+        return f"{seconds / 60:.2g} min" if seconds < 600 else f"{seconds / 60:.0f} min"
     return f"{seconds / 3600:.1f} h" if seconds < 3 * 86400 else f"{seconds / 86400:.1f} days"
 
 
@@ -239,13 +241,13 @@ def sweep_estimate(rows, groups, measured, plans, launcher, jobs, gpus, machine,
     limit_s = parse_slurm_time(time_limit)
     table, runs = {}, {}
     for row in rows:
-        m = found[row["key"]]
+        m, first = found[row["key"]], groups[row["key"]][0]  # first: the run measured
         p = projected_run(m)
         runs[row["run_dir"]] = p["total_s"]
         cell = table.setdefault((row["algo"], row["dataset"], row["setting"]), {
             "algo": row["algo"], "dataset": row["dataset"], "setting": row["setting"],
-            "measured_as": None if groups[row["key"]][0]["algo"] == row["algo"] and m["dataset"] == row["dataset"]
-            else f"{groups[row['key']][0]['algo']} on {m['dataset']}",
+            "measured_as": None if (first["algo"], first["dataset"]) == (row["algo"], row["dataset"])
+            else f"{first['algo']} on {first['dataset']}",
             "grad_steps_per_s": m["grad_steps_per_s"], "eval_s": m["eval_s"], "evaluations": p["evaluations"],
             "final_eval_s": m["final_eval_s"], "load_s": m["load_s"], "train_s": p["train_s"],
             "hours_per_run": p["total_s"] / 3600, "runs": 0, "run_hours": 0.0,
@@ -302,14 +304,17 @@ def estimate_text(e: dict) -> str:
         " Rows marked * take the measurement of their algorithm (FBC: BC's, FDT: DT's, the same networks and"
         " budgets plus a filter) on a dataset of the same env family. Evaluation: each episode bounded by its full"
         " length (1000 steps on D4RL, the horizon on robomimic), as an untrained policy falls early.",
-        f"sweep: {s['runs']} runs ({e['finished']} finished already), {hours(s['run_hours'] * 3600)} run-hours, "
+        "sweep"
+        + (f" (RUNS_PER_GPU={e['runs_per_gpu']})" if e["runs_per_gpu"] else "")
+        + f": {s['runs']} runs ({e['finished']} finished already), {hours(s['run_hours'] * 3600)} run-hours, "
         f"about {duration(s['wall_s'])} wall-clock with {where} (profile {e['profile']})",
     ]
     if e["runs_per_gpu"] is not None:
         tries = ", ".join(f"RUNS_PER_GPU={p}: {v['at_once']} at once, {duration(v['wall_s'])}"
                           for p, v in e["plans"].items())  # fmt: skip
-        out.append(f"{tries}; RUNS_PER_GPU={e['runs_per_gpu']} ends the sweep soonest "
-                   f"({s['gpu_hours']:.3g} GPU-hours on {len(e['gpus'])} GPU(s))")  # fmt: skip
+        best = e["runs_per_gpu"]
+        out.append(f"{tries}; RUNS_PER_GPU={best} ends the sweep soonest ({s['gpu_hours']:.3g} GPU-hours on "
+                   f"{len(e['gpus'])} GPU(s)): RUNS_PER_GPU={best} bash benchmark.sh ...")  # fmt: skip
     if slurm:
         sl = e["slurm"]
         out.append(
@@ -319,6 +324,8 @@ def estimate_text(e: dict) -> str:
             + (
                 "no run requeues"
                 if sl["requeues"] == 0
+                else "a run never ends: each session stops before it has made up its start-up and one epoch"
+                if sl["requeues"] == float("inf")
                 else f"a run requeues up to {sl['requeues']:g} time(s) (each: a ~2-minute hold, its start-up, up to "
                 "one epoch again)"
             )
@@ -382,7 +389,7 @@ def eta_line(status_dir: Path, since: float, at_once: int, estimate: Path, index
     busy = [to_take(d) for d, _ in running]
     later = [to_take(d) for d in queued]
     if None in busy or None in later:
-        return head + f", ETA after a run of each algorithm has finished ({at_once} at once)" + tail
+        return head + f", ETA once a run has finished ({at_once} at once)" + tail
     busy = [max(t - elapsed, 0.0) for t, (_, elapsed) in zip(busy, running)]
     left = sum(busy) + sum(later)
     end = now + wall_clock(later, at_once, busy)

@@ -1,0 +1,282 @@
+"""benchmark.sh --estimate (benchmarks/estimate.py measures, reporting/cost.py projects) and the ETA line of a
+running sweep: the refusals, the run list grouped by cost, the projection's arithmetic, the table and
+estimate.json, the ETA; in the full suite, projections against real sweeps, the runs-per-GPU choice on a fake
+GPU box and SLURM's --time."""
+
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+sys.path.insert(0, str(ROOT))
+import estimate  # noqa: E402
+
+from reporting import cost  # noqa: E402
+
+SETTINGS = ("ALGOS", "DATASETS", "SEEDS", "JOBS", "RUNS", "RESULTS", "PROFILE", "LAUNCHER", "GPUS", "RUNS_PER_GPU",
+            "SBATCH_ARGS", "REPORT_SBATCH_ARGS", "REEVALUATE_BEST", "MUJOCO_EGL_DEVICE_ID",
+            "OMP_NUM_THREADS")  # fmt: skip
+
+
+def bench(*args, cwd, env=None, timeout=600):
+    full = {k: v for k, v in os.environ.items() if k not in SETTINGS}
+    full.update({"PYTHON": sys.executable, **(env or {})})
+    return subprocess.run(["bash", str(ROOT / "benchmark.sh"), *args], cwd=cwd, env=full, capture_output=True,
+                          text=True, timeout=timeout)  # fmt: skip
+
+
+def run_list(*args, tmp_path):
+    """The commands of a dry run, as benchmark.sh hands them to estimate.py."""
+    proc = bench(*args, "--dry-run", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    return [line for line in proc.stdout.splitlines() if line and not line.startswith("#")]
+
+
+@pytest.mark.parametrize("other", ["--dry-run", "--reevaluate-best"])
+def test_estimate_with_dry_run_or_reevaluate_best_is_one_line_and_writes_nothing(other, tmp_path):
+    proc = bench("--quick", "--estimate", other, cwd=tmp_path)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr == (
+        "benchmark.sh: --estimate measures the sweep and runs none of it: leave out --dry-run and --reevaluate-best\n"
+    )
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_each_distinct_cost_is_measured_once(tmp_path):
+    quick = estimate.run_rows(run_list("--quick", tmp_path=tmp_path))
+    assert len(quick) == 12 and len({r["key"] for r in quick}) == 1  # BC = FBC, 3 seeds, 2 Hopper sets
+    paper = estimate.run_rows(run_list(tmp_path=tmp_path))
+    keys = {r["key"][:2] for r in paper}
+    assert len(paper) == 275 and keys == {(a, f) for a in ("bc", "cql", "dt") for f in
+                                          ("halfcheetah", "hopper", "walker2d", "lift", "can")}  # fmt: skip
+    conditioning = estimate.run_rows(run_list("--profile", "conditioning-quick", "--datasets", "hopper-medium",
+                                              tmp_path=tmp_path))  # fmt: skip
+    assert len({r["key"] for r in conditioning}) == 6  # K = 1, 5, 20, with and without returns: each its own cost
+    assert {r["setting"] for r in conditioning} == {"", "k1", "k5", "k1-noreturn", "k5-noreturn", "k20-noreturn"}
+    assert estimate.family("/data/walker2d_medium.hdf5") == estimate.family("walker2d-medium-expert") == "walker2d"
+    assert estimate.family("mujoco/hopper/medium-v0") == "hopper" and estimate.family("can-mg-dense") == "can"
+
+
+def measurement(dataset="hopper_medium_replay", rate=500.0, epochs=10, steps=1000, eval_every=2, **more):
+    return {"script": "bc", "dataset": dataset, "benchmark": "d4rl", "episode_length": 1000, "hardware": "a CPU",
+            "device": "cpu", "threads": 1, "load_s": 4.0, "grad_steps_per_s": rate, "warmup_extra_s": 0.5,
+            "steps_measured": 100, "eval_s": 3.0, "final_eval_s": 6.0,
+            "budget": {"epochs": epochs, "steps_per_epoch": steps, "eval_every": eval_every}, **more}  # fmt: skip
+
+
+def test_a_run_is_its_start_up_warm_up_steps_and_every_evaluation():
+    p = cost.projected_run(measurement())
+    assert p["evaluations"] == 4  # after epochs 2, 4, 6, 8; the 10th is the final one
+    assert p["train_s"] == pytest.approx(0.5 + 10_000 / 500)
+    assert p["total_s"] == pytest.approx(4.0 + 20.5 + 4 * 3.0 + 6.0)
+    assert cost.projected_run(measurement(eval_every=10**9))["evaluations"] == 0
+
+
+def test_the_sweeps_wall_clock_is_the_pools():
+    assert cost.wall_clock([3, 3, 3], 2) == 6
+    assert cost.wall_clock([5, 1, 1, 1], 2) == 5
+    assert cost.wall_clock([2, 2], 4) == 2
+    assert cost.wall_clock([4], 2, busy=[3, 1]) == 5  # the slot that frees first takes the next run
+    assert cost.wall_clock([], 3) == 0
+
+
+def test_slurm_times_parse_round_up_and_count_requeues():
+    for value, seconds in [("90", 5400), ("10:30", 630), ("4:00:00", 14400), ("1-12", 129600),
+                           ("2-01:30", 178200), ("1-00:00:10", 86410)]:  # fmt: skip
+        assert cost.parse_slurm_time(value) == seconds, value
+    assert cost.parse_slurm_time("UNLIMITED") == float("inf")
+    assert cost.slurm_time(3601) == "1:05:00" and cost.slurm_time(86400 + 60) == "1-00:05:00"
+    assert cost.requeues(3000, 3600, 60, 30) == 0  # ends before the USR1 at 3420 s
+    assert cost.requeues(5000, 3600, 60, 30) == 1  # 3420 s, then 3330 s more per session
+    assert cost.requeues(10_000, 3600, 60, 30) == 2
+    assert cost.requeues(10_000, 300, 60, 90) == float("inf")  # a session cannot make up its start-up and an epoch
+    args = "--partition=gpu --time 2:00:00 -c 8 --gres=gpu:1"
+    assert estimate.slurm_setting(args, ("--time", "-t"), "12:00:00") == "2:00:00"
+    assert estimate.slurm_setting(args, ("--cpus-per-task", "-c"), "4") == "8"
+    assert estimate.slurm_setting("-t90", ("--time", "-t"), "12:00:00") == "90"
+
+
+def test_the_table_and_estimate_json_hold_every_row_run_and_the_sweep(tmp_path):
+    rows = estimate.run_rows(run_list("--quick", tmp_path=tmp_path))  # a SLURM sweep has the same list
+    groups = {}
+    for row in rows:
+        groups.setdefault(row["key"], []).append(row)
+    measured = {"slurm": {key: measurement(rate=100.0) for key in groups}}
+    e = cost.sweep_estimate(rows, groups, measured, {"slurm": (1, 2)}, launcher="slurm", jobs=4, gpus=[],
+                            machine="a CPU, 2 cores", profile="quick", skipped=0, time_limit="0:06:00")  # fmt: skip
+    per_run = 4.0 + 0.5 + 10_000 / 100 + 4 * 3.0 + 6.0
+    assert sorted(e["runs"]) == sorted(r["run_dir"] for r in rows) and set(e["runs"].values()) == {per_run}
+    assert [(r["algo"], r["dataset"], r["runs"]) for r in e["rows"]] == [
+        (a, d, 3) for d in ("hopper-medium-replay", "hopper-medium-expert") for a in ("bc", "fbc")
+    ]
+    assert [r["measured_as"] for r in e["rows"]] == [None] + 3 * ["bc on hopper-medium-replay"]
+    assert e["sweep"]["run_hours"] == pytest.approx(12 * per_run / 3600)
+    assert e["sweep"]["wall_s"] == pytest.approx(3 * per_run)  # 12 runs, 4 tasks at once
+    assert e["slurm"]["time_needed"] == cost.slurm_time(per_run * 1.5 + 180)
+    assert e["slurm"]["requeues"] == 0
+    short = cost.sweep_estimate(rows, groups, measured, {"slurm": (1, 2)}, launcher="slurm", jobs=0, gpus=[],
+                                machine="a CPU", profile="quick", skipped=0, time_limit="0:04:00")  # fmt: skip
+    assert short["slurm"]["requeues"] == 2 and short["sweep"]["wall_s"] == pytest.approx(per_run)
+    text = cost.estimate_text(e).splitlines()
+    head = [c.strip() for c in text[0].split("|")[1:-1]]
+    assert head == ["run", "grad steps/s", "s / eval", "s final eval", "start-up s", "h / run", "runs", "run-hours",
+                    "requeues"]  # fmt: skip
+    assert text[2].split("|")[1].strip() == "BC hopper-medium-replay" and text[3].split("|")[1].strip().endswith("*")
+    assert any(line.startswith("sweep: 12 runs (0 finished already), ") for line in text)
+    assert any("full length" in line for line in text)  # evaluation bounded by the episodes' full length, said so
+    assert any(line.startswith(f"slurm: each task needs --time={e['slurm']['time_needed']} ") for line in text)
+    json.dumps(e)  # estimate.json holds it as it is
+
+
+def sweep_folder(tmp_path, times):
+    """A running sweep's STATUS_DIR and run folders: `times` per run, (began, ended or None, exit status)."""
+    status = tmp_path / "status"
+    status.mkdir(parents=True)
+    dirs = []
+    for i, (began, ended, rc) in enumerate(times):
+        run = tmp_path / "runs" / f"{['bc', 'dt'][i % 2]}__hopper__s{i // 2}"
+        dirs.append(str(run))
+        if began is None:
+            continue
+        run.mkdir(parents=True)
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(began))
+        (run / "log.txt").write_text(f"=== {stamp} host: python algos/x.py ...\nepoch 1 ...\n")
+        if ended is not None:
+            (status / str(i)).write_text(f"{rc}\n")
+            os.utime(status / str(i), (ended, ended))
+    return status, dirs
+
+
+def test_the_eta_line_takes_the_estimate_scaled_by_the_finished_runs(tmp_path):
+    now = time.mktime((2030, 5, 6, 22, 0, 0, 0, 0, -1))
+    status, dirs = sweep_folder(tmp_path, [(now - 300, now - 100, 0), (now - 100, None, 0), (None, None, 0),
+                                           (None, None, 0)])  # fmt: skip
+    projected = {d: s for d, s in zip(dirs, [100.0, 3600.0, 100.0, 7200.0])}  # the first took twice its projection
+    (tmp_path / "estimate.json").write_text(json.dumps({"runs": projected}))
+    line = cost.eta_line(status, now - 400, 2, tmp_path / "estimate.json", 0, dirs, now)
+    # left: the running DT 7200 - 100 s; queued BC 200 s, DT 14400 s; 2 at once: BC beside the DT, then DT 14400 s
+    # in the slot BC frees at 200 s: 14600 s from now, 02:03:20 tomorrow
+    assert line == f"[22:00:00] done 1/4, 6.0 run-hours left, ETA tomorrow 02:03 (2 at once); {dirs[0]} exit 0"
+    no_estimate = cost.eta_line(status, now - 400, 2, tmp_path / "none.json", 0, dirs, now)
+    assert (
+        ", 0.1 run-hours left, ETA 22:05 (2 at once)" in no_estimate
+    )  # each run as long as the BC run: 100 + 2 x 200 s
+    status2, dirs2 = sweep_folder(tmp_path / "b", [(now - 300, now - 100, 0), (now - 300, now - 60, 0),
+                                                   (None, None, 0), (None, None, 0)])  # fmt: skip
+    line = cost.eta_line(status2, now - 400, 1, tmp_path / "none.json", 1, dirs2, now)
+    assert line == f"[22:00:00] done 2/4, 0.1 run-hours left, ETA 22:07 (1 at once); {dirs2[1]} exit 0"  # 200 + 240 s
+    status4, dirs4 = sweep_folder(tmp_path / "d", [(now - 300, now - 100, 1), (None, None, 0)])
+    line = cost.eta_line(status4, now - 400, 1, tmp_path / "none.json", 0, dirs4, now)
+    assert line == f"[22:00:00] done 1/2, ETA once a run has finished (1 at once); {dirs4[0]} exit 1"  # it failed
+    status3, dirs3 = sweep_folder(tmp_path / "c", [(now - 300, now - 100, 0), (now - 300, now, 1)])
+    assert cost.eta_line(status3, now - 400, 1, tmp_path / "none.json", 1, dirs3, now).endswith(
+        f"done 2/2; {dirs3[1]} exit 1"
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Full suite: real measurements
+# ---------------------------------------------------------------------------------------------------------------------
+
+BUDGETS = {  # ~40 s a run on a 2-core CPU; evaluation a small share, as early falls end the real episodes sooner
+    "bc": ["--epochs", "8", "--steps-per-epoch", "1500"],
+    "dt": ["--epochs", "4", "--steps-per-epoch", "100", "--batch-size", "64"],
+}
+FEW_EPISODES = ["--eval-every", "100", "--eval-episodes", "1", "--final-eval-episodes", "1", "--eval-envs", "1"]
+
+
+def clock(stamp: str) -> int:
+    h, m, s = map(int, stamp.split(":"))
+    return 3600 * h + 60 * m + s
+
+
+@pytest.mark.slow  # an estimate, then the sweep it estimates
+@pytest.mark.parametrize("algo", sorted(BUDGETS))
+def test_each_runs_projection_and_the_sweeps_are_within_30_percent_of_the_sweep(algo, tmp_path, d4rl_file):
+    env = {"ALGOS": algo, "DATASETS": str(d4rl_file), "SEEDS": "0 1", "JOBS": "1", "RUNS": str(tmp_path / "runs"),
+           "RESULTS": str(tmp_path / "results")}  # fmt: skip
+    flags = ["--", *BUDGETS[algo], *FEW_EPISODES, "--device", "cpu"]
+    est = bench("--estimate", *flags, cwd=tmp_path, env=env)
+    assert est.returncode == 0, est.stdout + est.stderr
+    assert not (tmp_path / "runs").exists()  # nothing of the sweep's is written
+    assert len([line for line in est.stdout.splitlines() if "] measured " in line]) == 1  # the seeds share one
+    projected = json.loads((tmp_path / "results" / "estimate.json").read_text())
+    sweep = bench("--no-report", *flags, cwd=tmp_path, env=env)
+    assert sweep.returncode == 0, sweep.stdout + sweep.stderr
+    starts = dict(re.findall(r"^\[(\S+)\] start \d+/2 (\S+)", sweep.stdout, re.M)[i][::-1] for i in range(2))
+    ends = {d: t for t, d in re.findall(r"^\[(\S+)\] done \d/2.*; (\S+) exit 0$", sweep.stdout, re.M)}
+    ratios = {Path(d).name: (clock(ends[d]) - clock(starts[d])) / projected["runs"][d] for d in starts}
+    took = int(re.search(r"finished in (\d+)s", sweep.stdout)[1])
+    ratios["sweep"] = took / projected["sweep"]["wall_s"]
+    print(f"{algo}: measured / projected: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
+    assert all(0.7 <= r <= 1.3 for r in ratios.values()), ratios
+    eta = re.search(r"^\[\S+\] done 1/2, \S+ run-hours left, ETA \d\d:\d\d \(1 at once\); ", sweep.stdout, re.M)
+    assert eta, sweep.stdout
+
+
+@pytest.mark.slow  # three rounds of measurements
+@pytest.mark.gpu
+def test_on_a_gpu_box_it_tries_1_2_and_4_runs_per_gpu_and_recommends_the_soonest(tmp_path, d4rl_file):
+    """A one-GPU box (a fake nvidia-smi); the interpreter in PYTHON records what each run was told and trains it on
+    the CPU in the GPU's stead."""
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "nvidia-smi").write_text('#!/bin/sh\necho "GPU 0: NVIDIA H100 80GB HBM3 (UUID: GPU-aaaa)"\n')
+    (fake / "python").write_text(
+        "#!/usr/bin/env bash\n"
+        f'echo "$CUDA_VISIBLE_DEVICES $*" >> {tmp_path / "told.txt"}\n'
+        'args=(); for a in "$@"; do [ "$a" = cuda ] && a=cpu; args+=("$a"); done\n'
+        f'exec {sys.executable} "${{args[@]}}"\n'
+    )
+    for f in fake.iterdir():
+        f.chmod(0o755)
+    env = {
+        "ALGOS": "bc",
+        "DATASETS": str(d4rl_file),
+        "SEEDS": "0 1 2",
+        "RUNS": str(tmp_path / "runs"),
+        "RESULTS": str(tmp_path / "results"),
+        "PATH": f"{fake}:{os.environ['PATH']}",
+        "PYTHON": str(fake / "python"),
+    }
+    env.pop("CUDA_VISIBLE_DEVICES", None)  # fmt: skip
+    full = {k: v for k, v in os.environ.items() if k not in (*SETTINGS, "CUDA_VISIBLE_DEVICES")}
+    flags = ["--epochs", "2", "--steps-per-epoch", "200", *FEW_EPISODES]
+    proc = subprocess.run(["bash", str(ROOT / "benchmark.sh"), "--estimate", "--", *flags], cwd=tmp_path,
+                          env={**full, **env}, capture_output=True, text=True, timeout=900)  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    e = json.loads((tmp_path / "results" / "estimate.json").read_text())
+    assert set(e["plans"]) == {"1", "2", "4"} and [e["plans"][p]["at_once"] for p in "124"] == [1, 2, 4]
+    assert e["runs_per_gpu"] == min((1, 2, 4), key=lambda p: e["plans"][str(p)]["wall_s"])
+    assert f"RUNS_PER_GPU={e['runs_per_gpu']} ends the sweep soonest" in proc.stdout
+    measured = [line for line in proc.stdout.splitlines() if "] measured " in line]
+    assert [re.search(r"(\d) at once", line)[1] for line in measured] == ["1", "2", "4"]
+    probes = [shlex.split(line) for line in (tmp_path / "told.txt").read_text().splitlines() if " probe " in line]
+    assert len(probes) >= 1 + 2 + 4 - 3  # each round's measurement, and copies of it beside it
+    assert all(words[0] == "0" and words[-2:] == ["--device", "cuda"] for words in probes)  # its GPU, told cuda
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.slow  # a measurement
+def test_with_slurm_it_gives_each_tasks_time_and_the_requeues_of_a_shorter_one(tmp_path, d4rl_file):
+    env = {"ALGOS": "bc", "DATASETS": str(d4rl_file), "SEEDS": "0", "RUNS": str(tmp_path / "runs"),
+           "RESULTS": str(tmp_path / "results"), "SBATCH_ARGS": "--partition=cpu --time=3:30 -c 1"}  # fmt: skip
+    flags = ["--", "--epochs", "10", "--steps-per-epoch", "2000", *FEW_EPISODES]
+    proc = bench("--launcher", "slurm", "--estimate", *flags, cwd=tmp_path, env=env)  # no sbatch here: none needed
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    e = json.loads((tmp_path / "results" / "estimate.json").read_text())
+    longest = e["slurm"]["longest_task_s"]
+    assert cost.parse_slurm_time(e["slurm"]["time_needed"]) >= longest * 1.5 + 180
+    assert e["slurm"]["requeues"] == cost.requeues(longest, 210, e["measurements"][0]["load_s"], 2000 /
+                                                   e["measurements"][0]["grad_steps_per_s"])  # fmt: skip
+    assert e["measurements"][0]["threads"] == 1  # the task's one CPU
+    assert f"slurm: each task needs --time={e['slurm']['time_needed']}" in proc.stdout
+    assert not (tmp_path / "runs").exists()
