@@ -152,7 +152,7 @@ usage() { sed -n '2,/^set -u/p' "$0" | sed '$d' | sed 's/^# \{0,1\}//'; }
 die() { echo "benchmark.sh: $*" >&2; exit 2; }
 
 DRY_RUN=0 REPORT=1 ESTIMATE=0 EXTRA=()
-STOPPED_EXIT=75  # what a script exits with when a signal stopped it (algos/*.py): resume, not failure
+STOPPED_EXIT=75 LOCKED_EXIT=73 DISK_FULL_EXIT=74  # a script's exit when a signal stopped it (resume, not failure), another process holds its folder, the disk is full (algos/*.py)
 while [ $# -gt 0 ]; do
     case "$1" in
         --algos)     [ $# -ge 2 ] || die "$1 needs a value"; ALGOS="$2"; shift 2 ;;
@@ -424,8 +424,8 @@ record_seeds() {  # $RUNS/seeds.txt: the seeds swept into $RUNS, this sweep's an
     local seeds
     mkdir -p "$RUNS"
     seeds="$(cat "$RUNS/seeds.txt" 2> /dev/null) ${SEED_LIST[*]}"
-    printf '%s\n' $seeds | grep -xE '[0-9]+' | sort -n -u | paste -s -d ' ' > "$RUNS/seeds.txt.tmp" \
-        && mv "$RUNS/seeds.txt.tmp" "$RUNS/seeds.txt"
+    printf '%s\n' $seeds | grep -xE '[0-9]+' | sort -n -u | paste -s -d ' ' 2> /dev/null > "$RUNS/seeds.txt.tmp" \
+        && mv "$RUNS/seeds.txt.tmp" "$RUNS/seeds.txt" || { rm -f "$RUNS/seeds.txt.tmp"; die "cannot write $RUNS/seeds.txt ($(df -P "$RUNS" | awk 'NR == 2 {printf "%.3g MB", $4 * 1024 / 1e6}') free there): free space and run again"; }
 }
 
 slurm_script() {  # the sweep's batch script: task k runs RUN_CMDS[k] in RUN_DIRS[k]; `report` as $1 is the report job
@@ -600,6 +600,7 @@ run_one() {  # index slot: run RUN_CMDS[index] on the slot's cores and GPU; its 
     run_in_dir "${RUN_DIRS[$i]}" "${RUN_CMDS[$i]}"
     rc=$?
     echo "$rc" > "$STATUS_DIR/$i"
+    case "$rc" in "$LOCKED_EXIT") echo "[$(date '+%T')] skipped ($(tail -n 1 "${RUN_DIRS[$i]}/log.txt" | sed 's/^error: //'))"; return "$rc" ;; "$DISK_FULL_EXIT") echo "benchmark.sh: ${RUN_DIRS[$i]} found its disk full ($(df -P "${RUN_DIRS[$i]}" | awk 'NR == 2 {printf "%.3g MB", $4 * 1024 / 1e6}') free there): no further runs start; free space, then run benchmark.sh again to go on" >&2 ;; esac
     "$PYTHON" -c 'import sys; sys.path.insert(0, sys.argv[1]); from reporting.cost import eta_main; eta_main(sys.argv[2:])' \
         "$HERE" "$STATUS_DIR" "$sweep_start" "$JOBS" "$RESULTS/estimate.json" "$i" -- "${RUN_DIRS[@]}" || echo "[$(date '+%T')] done ($rc) ${RUN_DIRS[$i]}"
     return "$rc"
@@ -608,7 +609,7 @@ run_one() {  # index slot: run RUN_CMDS[index] on the slot's cores and GPU; its 
 sweep_start=$(date +%s)
 echo "$total runs to do, $skipped $what, $JOBS at once (profile $PROFILE)"
 for i in "${!RUN_CMDS[@]}"; do
-    while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done
+    while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done; grep -qsx "$DISK_FULL_EXIT" "$STATUS_DIR"/* && break
     slot=0  # the first slot whose run has ended
     while [ -n "${SLOT_RUN[$slot]:-}" ] && [ ! -f "$STATUS_DIR/${SLOT_RUN[$slot]}" ]; do slot=$((slot + 1)); done
     SLOT_RUN[$slot]=$i
@@ -623,7 +624,7 @@ elapsed=$(( $(date +%s) - sweep_start ))
 
 failed=0
 for i in "${!RUN_CMDS[@]}"; do
-    rc="$(cat "$STATUS_DIR/$i" 2>/dev/null || echo '?')"
+    rc="$(cat "$STATUS_DIR/$i" 2>/dev/null)" || { failed=$((failed + 1)); continue; }  # not started: the disk is full
     if [ "$rc" != 0 ]; then
         [ "$failed" = 0 ] && echo "Failed runs:"
         echo "  exit $rc: ${RUN_DIRS[$i]}  (log: ${RUN_DIRS[$i]}/log.txt)"

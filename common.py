@@ -17,6 +17,7 @@ import gc
 import hashlib
 import http.client
 import json
+import logging
 import math
 import os
 import re
@@ -987,6 +988,9 @@ class RobosuiteEnv(gym.Env):
         # robosuite asserts at import that MUJOCO_EGL_DEVICE_ID appears in CUDA_VISIBLE_DEVICES, as if EGL numbered
         # the GPUs as CUDA does; it does not (render_device), so the id is hidden from that check, and read later
         egl_device = os.environ.pop("MUJOCO_EGL_DEVICE_ID", None)
+        # its import warns of what no run here uses (a private macro file, robosuite_models' robots, GR1's mink IK):
+        # its logger is off for the import only, and what robosuite logs while making or stepping an env shows
+        logging.getLogger("robosuite_logs").disabled = True
         try:
             import robosuite
             from robosuite.controllers.composite.composite_controller_factory import (
@@ -995,6 +999,7 @@ class RobosuiteEnv(gym.Env):
         except ImportError:
             raise DatasetError("robomimic datasets need robosuite: pip install robosuite==1.5.2") from None
         finally:
+            logging.getLogger("robosuite_logs").disabled = False
             if egl_device is not None:
                 os.environ["MUJOCO_EGL_DEVICE_ID"] = egl_device
         from robosuite.controllers import ALL_COMPOSITE_CONTROLLERS, ALL_PART_CONTROLLERS

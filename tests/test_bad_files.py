@@ -310,6 +310,9 @@ def test_a_script_refuses_a_bad_file_in_one_line_or_trains(
     if refused:
         assert result.returncode == 1, result.stderr[-3000:]
         assert len(errors) == 1, result.stderr[-3000:]
+        # the project's lines only: the data's count, then the error; none of robosuite's import warnings
+        assert result.stderr.splitlines() == errors, result.stderr[-3000:]
+        assert all(line.startswith(f"{path.stem}: ") for line in result.stdout.splitlines()), result.stdout
         assert not run.exists()
     else:
         assert result.returncode == 0 and not errors, result.stderr[-3000:]
