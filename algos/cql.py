@@ -455,6 +455,9 @@ def evaluate_policy(actor, envs, data, episodes, seed, config, args, device):
 
 
 import csv
+import errno
+import fcntl
+import io
 import json
 import os
 import pickle
@@ -462,8 +465,10 @@ import platform
 import re
 import shutil
 import signal
+import socket
 import sys
 import time
+import traceback
 from dataclasses import asdict
 from pathlib import Path
 
@@ -598,14 +603,70 @@ def hardware_name(device) -> str:
     return platform.processor() or "unknown CPU"
 
 
-def save_atomic(path: Path, write) -> None:
-    """Write through a temporary file and rename, so a kill never leaves half a file."""
+def save_atomic(path: Path, data) -> None:
+    """Write `data` (bytes, or what torch.save takes) through a temporary file and rename, so a kill never leaves
+    half a file, and a full disk leaves the file as it was. Serialized first: the space it needs is known."""
+    if not isinstance(data, bytes):
+        buffer = io.BytesIO()
+        torch.save(data, buffer)  # to a file on a full disk, torch.save's error does not say the disk is full
+        data = buffer.getvalue()
     tmp = path.with_name(path.name + ".tmp")
     try:
-        write(tmp)
+        tmp.write_bytes(data)
         os.replace(tmp, path)
-    finally:  # a stop signal in the middle of write() leaves no .tmp behind
+    except OSError as err:
+        if err.errno in DISK_FULL:  # for `no_space`'s line: the file, and the bytes it needed
+            err.filename, err.needed = str(path), len(data)
+        raise
+    finally:  # a stop signal or a full disk in the middle of the write leaves no .tmp behind
         tmp.unlink(missing_ok=True)
+
+
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)  # no space left on the device; the disk quota reached
+
+
+def no_space(err: OSError, run_dir) -> str:
+    """The line of a write that found the disk full: the file (a print to a log there names none), the space it
+    needed where known (save_atomic's writes), the space free there, and what to do."""
+    where = (Path(err.filename).parent if err.filename else Path(run_dir or "runs")).absolute()
+    free = shutil.disk_usage(next(p for p in (where, *where.parents) if p.exists())).free
+    needed = f"{err.needed / 1e6:.3g} MB needed, " if hasattr(err, "needed") else ""
+    return (
+        f"{err.strerror.lower()} writing {err.filename or 'the output of the run (its log)'} ({needed}"
+        f"{free / 1e6:.3g} MB free there): free space, then run it again (--resume continues a run)"
+    )
+
+
+def out_of_memory(err: BaseException, args) -> str:
+    """The line of a run out of memory: where (its traceback's functions: loading the data, evaluating, else
+    training), what it asked for, and the flag that sets that size, with its value."""
+    gpu = isinstance(err, torch.cuda.OutOfMemoryError)
+    asked = re.search(r"allocate ([\d.]+) (\w+)", str(err), re.IGNORECASE)  # numpy's, torch's CPU and CUDA messages
+    if asked:
+        asked = f"{float(asked[1]) / 2**30:.3g} GiB" if asked[2] == "bytes" else f"{asked[1]} {asked[2]}"
+    where = {frame.name for frame in traceback.extract_tb(err.__traceback__)}
+    if "load_dataset" in where:
+        doing, advice = "loading the data", "run fewer at once (benchmark.sh's JOBS), or give the run more memory"
+    elif where & {"evaluate", "make_envs"}:
+        doing, advice = "evaluating", f"lower --eval-envs {args.eval_envs} (fewer envs play the same episodes)"
+    else:
+        steps = f" x --context-len {args.context_len}" if hasattr(args, "context_len") else ""
+        doing, advice = "training", f"lower --batch-size {args.batch_size}{steps}"
+    asked = f" (asked for {asked})" if asked else ""
+    shared = ", or RUNS_PER_GPU where runs share the GPU" if gpu else ""
+    return f"out of {'GPU ' if gpu else ''}memory {doing}{asked}: {advice}{shared}"
+
+
+def exit_error(line: str, code: int = 1):
+    """Exit with `line` (`error: ` before it) on stderr and status `code`; on a full disk under the log the line is
+    lost, and the status still says what happened (benchmark.sh reads it)."""
+    if code == 1:
+        sys.exit(f"error: {line}")
+    try:
+        print(f"error: {line}", file=sys.stderr)
+    except OSError:
+        pass
+    sys.exit(code)
 
 
 def load_plain(path: Path):
@@ -636,7 +697,7 @@ def save_policy(path: Path, config: dict, evaluation: dict, obs_dim: int, act_di
     }
     for name, net in nets.items():
         policy[name] = {key: value.detach().cpu() for key, value in net.state_dict().items()}
-    save_atomic(path, lambda p: torch.save(policy, p))
+    save_atomic(path, policy)
 
 
 def load_policy(path: Path, device, rebuild):
@@ -705,7 +766,7 @@ def evaluate_policy_file(args, device: torch.device, rebuild, play) -> dict:
         "chosen_by": policy["evaluation"],  # the training evaluation after which the policy was saved
     }
     out = path.parent / f"{name}.json"
-    save_atomic(out, lambda p: p.write_text(json.dumps(result, indent=2)))
+    save_atomic(out, json.dumps(result, indent=2).encode())
     print(f"score {result['mean']:.3f} ± {result['std']:.3f} on {args.eval_episodes} episodes -> {out}")
     return result
 
@@ -716,7 +777,9 @@ EVAL_COLUMNS = ["epoch", "step", "wall_s", "return_mean", "return_std", "score"]
 class Run:
     """A run's folder, written as it goes: config.json at its start, checkpoint.pt after every epoch (all that a
     resumed run needs to continue exactly), evals.csv and policy_best.pt after every evaluation, policy_final.pt
-    and summary.json at its end; and its wandb run with --track."""
+    and summary.json at its end; and its wandb run with --track. `lock` is held while the run writes."""
+
+    current = None  # the Run whose folder this process writes, for a fault that `__main__` meets
 
     def __init__(self, args, dataset: str, variant: str, device: torch.device):
         """The folder (runs/<algo>__<dataset><variant>__s<seed>, named as benchmark.sh does) and, with --resume, its
@@ -730,6 +793,10 @@ class Run:
             print(f"{self.dir} is finished already (summary.json exists)")
             self.summary = json.loads((self.dir / "summary.json").read_text())
             return
+        self.lock_file = self.bar = None
+        self.made_dir = False
+        if (self.dir / "lock").exists():  # another process may hold the folder: found before anything is read
+            self.lock()
         if self.checkpoint_path.exists() and not args.resume:
             sys.exit(f"error: {self.dir} holds a run already: pass --resume to continue it, or delete the folder")
         self.checkpoint = load_plain(self.checkpoint_path) if args.resume and self.checkpoint_path.exists() else None
@@ -767,6 +834,8 @@ class Run:
             print(f"resuming {self.dir} after epoch {self.epoch}")
         self.made_dir = not self.dir.exists()
         self.dir.mkdir(parents=True, exist_ok=True)
+        if self.lock_file is None:
+            self.lock()
         self.config = {
             **asdict(self.args),
             "device": str(self.device),  # the device used, --device's default resolved
@@ -778,7 +847,7 @@ class Run:
             "hardware": self.starts[-1]["hardware"],
             "starts": self.starts,  # the hardware, torch and CUDA of each session, the first one first
         }
-        save_atomic(self.dir / "config.json", lambda p: p.write_text(json.dumps(self.config, indent=2)))
+        save_atomic(self.dir / "config.json", json.dumps(self.config, indent=2).encode())
         self.wandb = None
         if self.args.track:
             import wandb
@@ -799,6 +868,45 @@ class Run:
         self.started = self.mark = time.perf_counter()
         self.wall_before = self.clock["wall_s"]
         return self.epoch + 1
+
+    def lock(self) -> None:
+        """Hold the folder's `lock` file while this process lives (flock: the kernel drops it when the process ends,
+        killed or not), with this host and pid in it; a folder another process holds is one line, nothing written."""
+        self.lock_file = open(self.dir / "lock", "a+b", buffering=0)  # unbuffered: a write is done or refused at once
+        try:
+            fcntl.flock(self.lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self.lock_file.seek(0)
+            host, pid = (self.lock_file.read().decode(errors="replace").split() + ["?", "?"])[:2]
+            exit_error(f"{self.dir} is in use by pid {pid} on {host}, which holds its lock: a second process would "
+                       "write over its files; wait for that one to end, or stop it", LOCKED_EXIT)  # fmt: skip
+        Run.current = self  # the folder is this run's: a fault from here on is its `fail`
+        try:
+            self.lock_file.truncate(0)
+            self.lock_file.write(f"{socket.gethostname()} {os.getpid()}\n".encode())
+        except OSError as err:  # a full disk: the line names the file
+            err.filename = str(self.dir / "lock")
+            raise
+
+    def fail(self, message: str, code: int = 1):
+        """End the run with one error line and exit status `code`. Its last checkpoint stays; before the first one
+        there is nothing to resume from, and nothing of the run is kept: the folder if the run made it, else its
+        files."""
+        if not self.checkpoint_path.exists():
+            if self.made_dir:
+                shutil.rmtree(self.dir, ignore_errors=True)
+            for name in ("config.json", "evals.csv", "policy_best.pt", "lock"):  # in a folder made before it
+                (self.dir / name).unlink(missing_ok=True)
+        kept = (
+            f"the last good checkpoint is {self.checkpoint_path}"
+            if self.checkpoint_path.exists()
+            else "no checkpoint was written yet"
+        )
+        Run.current = None
+        self.lock_file.close()
+        if self.bar is not None:  # the error line on a line of its own
+            self.bar.close()
+        exit_error(f"{message}; {kept}", code)
 
     def kept(self, key: str, value):
         """`value`, or the config entry `key` of the run being resumed: a setting resolved from the machine (DT's
@@ -823,14 +931,7 @@ class Run:
             bad_step = (epoch - 1) * self.args.steps_per_epoch + step + 1
             name, value = list(losses)[column], values[step, column].item()
             named = f" ({name})" if len(losses) > 1 else ""
-            if not self.checkpoint_path.exists():  # nothing to resume from: nothing of this run is kept
-                shutil.rmtree(self.dir) if self.made_dir else (self.dir / "config.json").unlink(missing_ok=True)
-            kept = (
-                f"the last good checkpoint is {self.checkpoint_path}"
-                if self.checkpoint_path.exists()
-                else "no checkpoint was written yet"
-            )
-            sys.exit(f"error: the loss became {value}{named} at gradient step {bad_step}; {kept}")
+            self.fail(f"the loss became {value}{named} at gradient step {bad_step}")
         self.clock["train_s"] += self.lap()  # after the check: on a GPU, the epoch's steps have run by then
         means = dict(zip(losses, values.mean(0).tolist()))
         self.bar.update(self.args.steps_per_epoch)
@@ -869,13 +970,11 @@ class Run:
             f"epoch {epoch}: score {row['score']:.3f}  return {row['return_mean']:.1f} ± {row['return_std']:.1f}"
         )
 
-        def write_evals(path):
-            with open(path, "w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=list(row))
-                writer.writeheader()
-                writer.writerows(self.evals)
-
-        save_atomic(self.dir / "evals.csv", write_evals)
+        evals = io.StringIO(newline="")
+        writer = csv.DictWriter(evals, fieldnames=list(row))
+        writer.writeheader()
+        writer.writerows(self.evals)
+        save_atomic(self.dir / "evals.csv", evals.getvalue().encode())
         if row["score"] > max((r["score"] for r in self.evals[:-1]), default=-np.inf):
             self.save_policy("policy_best.pt", {**row, "episodes": episodes, "seed": self.eval_seed})
 
@@ -900,7 +999,7 @@ class Run:
             "starts": self.starts,
             "config": self.config,  # what `kept` reads back
         }
-        save_atomic(self.checkpoint_path, lambda p: torch.save(ckpt, p))
+        save_atomic(self.checkpoint_path, ckpt)
         self.lap()  # the checkpoint's time is neither training nor evaluation
 
     def finish(self, summary: dict | None = None) -> dict:
@@ -926,10 +1025,12 @@ class Run:
             **(summary or {}),
             **{f"final_{k}": last[k] for k in last if k not in EVAL_COLUMNS},
         }
-        save_atomic(self.dir / "summary.json", lambda p: p.write_text(json.dumps(summary, indent=2)))
+        save_atomic(self.dir / "summary.json", json.dumps(summary, indent=2).encode())
         if self.wandb:
             self.wandb.summary.update(summary)
             self.wandb.finish()
+        Run.current = None
+        self.lock_file.close()
         print(f"best score {summary['best_score']:.3f}, final score {summary['final_score']:.3f} -> {self.dir}")
         return summary
 
@@ -939,6 +1040,8 @@ class Stopped(Exception):
 
 
 STOPPED_EXIT = 75  # EX_TEMPFAIL, "try again later": benchmark.sh's SLURM task requeues a run that exits with it
+LOCKED_EXIT = 73  # EX_CANTCREAT: another process holds the run folder; benchmark.sh says so and goes on
+DISK_FULL_EXIT = 74  # EX_IOERR: the disk is full; benchmark.sh starts no further runs
 
 
 def raise_stopped(signum, frame):
@@ -960,3 +1063,11 @@ if __name__ == "__main__":
             wandb.finish(exit_code=STOPPED_EXIT)
         print(f"\nstopped by {err}: --resume continues from the checkpoint of the last finished epoch", file=sys.stderr)
         sys.exit(STOPPED_EXIT)
+    except Exception as err:  # a fault of the machine, wherever met: a full disk, memory running out; else a bug
+        if isinstance(err, OSError) and err.errno in DISK_FULL:  # the run's files, a video, its log
+            line, code = no_space(err, cli_args.run_dir), DISK_FULL_EXIT
+        elif isinstance(err, (MemoryError, torch.cuda.OutOfMemoryError)) or "allocate memory" in str(err):
+            line, code = out_of_memory(err, cli_args), 1  # torch's CPU allocator's and MuJoCo's errors say so
+        else:
+            raise
+        Run.current.fail(line, code) if Run.current else exit_error(line, code)

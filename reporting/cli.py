@@ -12,6 +12,7 @@ from .ablations import ablation_section
 from .aggregates import aggregate_section
 from .cost import cost_markdown, cost_rows, equal_time_sentence
 from .curves import plot_curves
+from .figures import written
 from .provenance import provenance_markdown, status_markdown
 from .runs import METRICS, PAPER_ALGOS, assign_rows, count, load_runs, row_label, score_of
 from .tables import build_tables, table_csv_rows, table_markdown
@@ -93,7 +94,8 @@ def main(args: Args) -> str:
         _, _, notes = assign_rows(runs)
         md += ["## Runs", "", status_markdown(runs, warnings, notes), ""]
     text = "\n".join(md)
-    (out / "report.md").write_text(text)
+    with written(out / "report.md"):
+        (out / "report.md").write_text(text)
     return text
 
 
@@ -153,7 +155,7 @@ def paper_tables(runs, algos, expected_seeds: int, reevaluated: bool) -> tuple[l
 
 
 def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
+    with written(path), open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)

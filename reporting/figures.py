@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import math
+import shutil
 import textwrap
 from pathlib import Path
 
@@ -36,8 +39,26 @@ MAX_PNG_BYTES = 300_000  # a PNG of a docs page stays under this (tests/test_doc
 def write_png(fig, path: Path, dpi: int, **savefig_args) -> Path:
     """`fig` saved to `path` at `dpi`, or, where that file is over MAX_PNG_BYTES, at the lower
     resolution that brings it under (a PNG's size grows about with its pixels, dpi squared)."""
-    fig.savefig(path, dpi=dpi, **savefig_args)
-    while (size := path.stat().st_size) > MAX_PNG_BYTES and dpi > 10:
-        dpi = max(10, int(dpi * min(0.9, math.sqrt(MAX_PNG_BYTES / size))))
+    with written(path):
         fig.savefig(path, dpi=dpi, **savefig_args)
+        while (size := path.stat().st_size) > MAX_PNG_BYTES and dpi > 10:
+            dpi = max(10, int(dpi * min(0.9, math.sqrt(MAX_PNG_BYTES / size))))
+            fig.savefig(path, dpi=dpi, **savefig_args)
     return path
+
+
+@contextlib.contextmanager
+def written(path: Path):
+    """Write `path` in the block: a full disk or quota there is one error line naming it and the space free, and
+    the half-written file is removed."""
+    try:
+        yield
+    except OSError as err:
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        path.unlink(missing_ok=True)
+        free = shutil.disk_usage(path.parent).free / 1e6
+        raise SystemExit(
+            f"error: {err.strerror.lower()} writing {path} ({free:.3g} MB free there): free space, then run report.py "
+            "again"
+        ) from None

@@ -1,0 +1,365 @@
+"""Faults of the machine, each produced for real: a full disk (a tmpfs of a few MB, filled up at each write of a run
+in turn), a second process on a run folder (a real flock held by another process), memory running out (a limit
+on the address space of the script's own process, set with setrlimit). Each ends in one `error:` line and its own
+exit status, nothing already written is lost, and a run that fails before its first checkpoint keeps nothing.
+
+The in-process runs execute the script's real `__main__` block (runpy), where the faults are handled; the tests
+with subprocesses and benchmark.sh are `slow`. A tmpfs needs root: elsewhere those tests are skipped, saying so.
+"""
+
+import errno
+import fcntl
+import os
+import re
+import runpy
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
+from test_runs import ENV, assert_same_end, command, wait_for
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = ["bc", "fbc", "cql", "dt", "fdt"]
+FAMILY = {"bc": "bc", "fbc": "bc", "cql": "cql", "dt": "dt", "fdt": "dt"}
+TINY = {
+    "bc": ["--batch-size", "16", "--hidden-dim", "32"],
+    "cql": ["--batch-size", "32", "--actor-hidden-dims", "32", "32", "--critic-hidden-dims", "32", "32"],
+    "dt": ["--batch-size", "8"],
+}
+LOCKED_EXIT, DISK_FULL_EXIT = 73, 74  # the block's, beside STOPPED_EXIT
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real filesystem of 16 MB (tmpfs), unmounted at the end; skipped where mounting is not permitted."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)], capture_output=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {mounted.stderr.decode().strip()}")
+    yield disk
+    subprocess.run(["umount", "-l", str(disk)], check=True)
+
+
+def fill(disk: Path) -> Path:
+    """Write a file on `disk` until the disk is full; the file, which frees the space when deleted."""
+    filler = disk / "filler"
+    with open(filler, "wb", buffering=0) as f:
+        try:
+            while True:
+                f.write(b"\0" * 4096)
+        except OSError as err:
+            assert err.errno == errno.ENOSPC
+    return filler
+
+
+def run_main(algo, *argv):
+    """Run algos/<algo>.py's `__main__` in this process, as `python algos/<algo>.py argv`: its exit status."""
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGUSR1, signal.SIGTERM)}  # the script sets its own
+    before = sys.argv
+    sys.argv = [f"{algo}.py", *map(str, argv)]
+    try:
+        runpy.run_path(str(ROOT / "algos" / f"{algo}.py"), run_name="__main__")
+        return 0
+    except SystemExit as stopped:
+        return stopped.code if isinstance(stopped.code, int) else 1
+    finally:
+        sys.argv = before
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+
+
+def tiny(algo, dataset, run_dir, *extra):
+    """The arguments of a tiny run: 3 epochs of 3 steps, an evaluation of one episode after each."""
+    return ["--dataset", dataset, "--device", "cpu", "--epochs", "3", "--steps-per-epoch", "3", "--eval-every", "1",
+            "--eval-episodes", "1", "--final-eval-episodes", "1", "--eval-envs", "1", *TINY[FAMILY[algo]],
+            "--run-dir", run_dir, *extra]  # fmt: skip
+
+
+def error_lines(stderr: str) -> list:
+    return [line for line in stderr.replace("\r", "\n").splitlines() if line.startswith("error:")]
+
+
+def files(folder: Path) -> dict:
+    """name -> bytes of every file in `folder` (and below)."""
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def reference(d4rl_file, tmp_path_factory):
+    """The run folder of each script's tiny run, run to its end without a fault."""
+    runs = {}
+
+    def run_dir(algo):
+        if algo not in runs:
+            runs[algo] = tmp_path_factory.mktemp(f"reference_{algo}") / "run"
+            assert run_main(algo, *tiny(algo, d4rl_file, runs[algo])) == 0
+        return runs[algo]
+
+    return run_dir
+
+
+# the write the disk fills up at (the file and which of its writes), and whether a checkpoint is written by then
+WRITES = {
+    "config.json": ("config.json", 1, False),
+    "first evaluation": ("evals.csv", 1, False),
+    "first checkpoint": ("checkpoint.pt", 1, False),
+    "later evaluation": ("evals.csv", 2, True),
+    "later policy_best.pt": ("policy_best.pt", 2, True),
+    "later checkpoint": ("checkpoint.pt", 2, True),
+    "final policy": ("policy_final.pt", 1, True),
+    "summary": ("summary.json", 1, True),
+}
+FAST_WRITES = ("first checkpoint", "later checkpoint", "summary")  # for bc; the rest, and the other scripts: slow
+
+
+@pytest.mark.parametrize(
+    "algo, write",
+    [
+        pytest.param(a, w, marks=() if a == "bc" and w in FAST_WRITES else pytest.mark.slow)
+        for a in SCRIPTS
+        for w in WRITES
+    ],
+)
+def test_a_full_disk_at_each_write_is_one_line_keeps_what_was_written_and_resume_ends_as_uninterrupted(
+    algo, write, d4rl_file, small_disk, reference, capsys, monkeypatch
+):
+    name, nth, checkpointed = WRITES[write]
+    run, seen, before = small_disk / "run", [], {}
+    write_bytes = Path.write_bytes
+
+    def disk_full_at_the_write(path, data):  # save_atomic writes <file>.tmp; the disk fills up just before it
+        if path.name == f"{name}.tmp":
+            seen.append(path)
+            if len(seen) == nth:
+                before.update(files(run))
+                fill(small_disk)
+        return write_bytes(path, data)
+
+    monkeypatch.setattr(Path, "write_bytes", disk_full_at_the_write)
+    assert run_main(algo, *tiny(algo, d4rl_file, run)) == DISK_FULL_EXIT
+    monkeypatch.undo()
+    errors = error_lines(capsys.readouterr().err)
+    assert len(errors) == 1, errors
+    line = re.escape(f"error: no space left on device writing {run / name} (") + r"([\d.e+]+) MB needed, ([\d.e+]+) MB"
+    needed, free = re.match(rf"{line} free there\): free space, then run it again", errors[0]).groups()
+    assert float(needed) > float(free)  # the file as serialized, and what the full disk had left then
+    if checkpointed:  # every file as it was before the write, and no .tmp
+        assert errors[0].endswith(f"; the last good checkpoint is {run / 'checkpoint.pt'}")
+        assert files(run) == before
+    else:  # nothing to resume from: nothing is kept
+        assert errors[0].endswith("; no checkpoint was written yet")
+        assert not run.exists()
+
+    (small_disk / "filler").unlink()
+    assert run_main(algo, *tiny(algo, d4rl_file, run, "--resume")) == 0
+    assert_same_end(run, reference(algo))
+    assert numbers(read_evals(run)) == numbers(read_evals(reference(algo)))
+
+
+def test_a_full_disk_before_anything_of_an_existing_folder_keeps_that_folder_as_it_was(d4rl_file, small_disk, capsys):
+    """benchmark.sh makes the folder (its log.txt) before the run: a run that fails before its first checkpoint
+    takes away what it wrote, and leaves the rest."""
+    run = small_disk / "run"
+    run.mkdir()
+    (run / "log.txt").write_text("=== a session\n")
+    filler = fill(small_disk)
+    assert run_main("bc", *tiny("bc", d4rl_file, run)) == DISK_FULL_EXIT
+    assert error_lines(capsys.readouterr().err)[0].startswith(f"error: no space left on device writing {run}/")
+    assert files(run) == {"log.txt": b"=== a session\n"}
+    filler.unlink()
+
+
+def hold_lock(run: Path, pid: int, host: str):
+    """A lock on `run` as a run holds it: flock on run/lock, with the holder's host and pid in it."""
+    lock = open(run / "lock", "a+")
+    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    lock.truncate(0)
+    lock.write(f"{host} {pid}\n")
+    lock.flush()
+    return lock
+
+
+def stat_all(folder: Path) -> dict:
+    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.iterdir())}
+
+
+def test_a_folder_another_process_holds_is_one_line_naming_it_and_nothing_is_written(d4rl_file, tmp_path, capsys):
+    """The lock is held here (another open file, as another process's would be); a run on the folder, resumed or
+    not, exits 73 with one line naming the holder's host and pid, and the folder is as it was. Released, the
+    resume goes on."""
+    run = tmp_path / "run"
+    assert run_main("bc", *tiny("bc", d4rl_file, run, "--epochs", "1")) == 0
+    (run / "summary.json").unlink()  # as if stopped after epoch 1 of 3
+    (run / "policy_final.pt").unlink()
+    lock = hold_lock(run, 4242, "node-17")
+    was = stat_all(run)
+    for extra in (["--resume"], []):
+        assert run_main("bc", *tiny("bc", d4rl_file, run, *extra)) == LOCKED_EXIT
+        assert error_lines(capsys.readouterr().err) == [
+            f"error: {run} is in use by pid 4242 on node-17, which holds its lock: a second process would write "
+            "over its files; wait for that one to end, or stop it"
+        ]
+        assert stat_all(run) == was
+    lock.close()
+    assert run_main("bc", *tiny("bc", d4rl_file, run, "--resume")) == 0
+    assert (run / "summary.json").exists()
+    assert (run / "lock").read_text() == f"{socket.gethostname()} {os.getpid()}\n"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["bc", "dt"])
+def test_two_processes_on_one_run_the_second_is_refused_and_a_killed_holder_blocks_no_resume(algo, d4rl_file, tmp_path):
+    """Two real processes: the second, started while the first trains (stopped with SIGSTOP, so the folder cannot
+    change under the comparison), exits 73 naming the first's host and pid and writes nothing; the first killed
+    (SIGKILL), its flock is gone with it and --resume ends as an uninterrupted run."""
+    run, reference = tmp_path / "run", tmp_path / "reference"
+    first = subprocess.Popen(command(algo, d4rl_file, run), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=ENV)
+    try:
+        wait_for(lambda: (run / "checkpoint.pt").exists(), first)
+        first.send_signal(signal.SIGSTOP)
+        was = stat_all(run)
+        second = subprocess.run(command(algo, d4rl_file, run, "--resume"), capture_output=True, text=True, env=ENV)
+        assert second.returncode == LOCKED_EXIT, second.stderr[-2000:]
+        assert error_lines(second.stderr) == [
+            f"error: {run} is in use by pid {first.pid} on {socket.gethostname()}, which holds its lock: a second "
+            "process would write over its files; wait for that one to end, or stop it"
+        ]
+        assert "Traceback" not in second.stderr
+        assert stat_all(run) == was
+        first.kill()
+        first.wait(timeout=60)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    resumed = subprocess.run(command(algo, d4rl_file, run, "--resume"), capture_output=True, text=True, env=ENV)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert subprocess.run(command(algo, d4rl_file, reference), capture_output=True, env=ENV).returncode == 0
+    assert_same_end(run, reference)
+
+
+def limited(limit_mb: int, algo: str, *argv):
+    """The script run as `python algos/<algo>.py argv` in a child process whose address space may grow by at most
+    `limit_mb` MB beyond what its imports took (RLIMIT_AS, set once torch, MuJoCo and the data readers are in)."""
+    code = (
+        "import resource, runpy, sys; import torch, h5py, gymnasium, common; "
+        "size = int(open('/proc/self/statm').read().split()[0]) * resource.getpagesize(); "
+        f"resource.setrlimit(resource.RLIMIT_AS, (size + {limit_mb} * 2**20,) * 2); "
+        f"sys.argv = ['{algo}.py', *sys.argv[1:]]; "
+        f"runpy.run_path('{ROOT / 'algos' / algo}.py', run_name='__main__')"
+    )
+    return subprocess.run([sys.executable, "-c", code, *map(str, argv)], capture_output=True, text=True, env=ENV)
+
+
+@pytest.mark.slow
+def test_memory_running_out_while_the_data_loads_is_one_line(tmp_path):
+    """A D4RL-layout file of 1M transitions (88 MB of states) loaded with 48 MB to spare."""
+    n = 1_000_000
+    data = write_d4rl(tmp_path / "hopper_large.hdf5", **d4rl_arrays([n // 2, n // 2], ["timeout", "terminal"]))
+    run = tmp_path / "run"
+    proc = limited(48, "bc", "--dataset", data, "--device", "cpu", "--run-dir", run)
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    errors = error_lines(proc.stderr)
+    assert len(errors) == 1 and errors[0].startswith("error: out of memory loading the data (asked for "), errors
+    assert "run fewer at once (benchmark.sh's JOBS), or give the run more memory" in errors[0]
+    assert not run.exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["bc", "dt"])
+def test_memory_running_out_for_a_batch_too_large_is_one_line_naming_the_flag_and_the_checkpoint_stays(
+    algo, d4rl_file, tmp_path
+):
+    """Resumed after epoch 1 with a batch whose indices alone take gigabytes: one line naming --batch-size (and
+    DT's --context-len) with the values asked for; the checkpoint is the one of epoch 1, byte for byte."""
+    run = tmp_path / "run"
+    assert run_main(algo, *tiny(algo, d4rl_file, run, "--epochs", "1")) == 0
+    (run / "summary.json").unlink()
+    checkpoint = (run / "checkpoint.pt").read_bytes()
+    batch = 200_000_000  # x 3 steps x 8 bytes of indices: 4.8 GB, where 512 MB are left
+    proc = limited(512, algo, *tiny(algo, d4rl_file, run, "--resume", "--batch-size", batch))
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    steps = " x --context-len 20" if FAMILY[algo] == "dt" else ""
+    assert error_lines(proc.stderr) == [
+        f"error: out of memory training (asked for 4.47 GiB): lower --batch-size {batch}{steps}; "
+        f"the last good checkpoint is {run / 'checkpoint.pt'}"
+    ]
+    assert (run / "checkpoint.pt").read_bytes() == checkpoint
+
+
+def test_a_full_disk_during_a_download_is_one_line_and_the_part_stays(http_server, isolated_cache, small_disk):
+    """The partial file keeps what arrived; the line names it, what was still to come and the space free."""
+    import common
+
+    payload = np.random.default_rng(0).bytes(20_000_000)  # more than the 16 MB disk
+    http_server.put("big.hdf5", payload)
+    with pytest.raises(common.DatasetError) as refused:
+        common.download(http_server.url("big.hdf5"), small_disk / "big.hdf5")
+    part = small_disk / "big.hdf5.part"
+    got = part.stat().st_size
+    free = shutil.disk_usage(small_disk).free
+    assert 0 < got < len(payload) and payload.startswith(part.read_bytes())
+    assert str(refused.value) == (
+        f"no space left on device writing {part} ({(len(payload) - got) / 1e6:.3g} MB still to come, "
+        f"{free / 1e6:.3g} MB free there): free space, then run again to resume the download"
+    )
+    assert not (small_disk / "big.hdf5").exists()
+
+
+def test_a_full_disk_under_the_report_is_one_line_naming_the_file(tmp_path, small_disk):
+    from reporting.cli import Args, main
+
+    filler = fill(small_disk)
+    with pytest.raises(SystemExit) as refused:
+        main(Args(runs=str(tmp_path / "no_runs"), out=str(small_disk / "results"), curves=False))
+    free = shutil.disk_usage(small_disk).free
+    assert str(refused.value) == (
+        f"error: no space left on device writing {small_disk / 'results' / 'tables.csv'} ({free / 1e6:.3g} MB free "
+        "there): free space, then run report.py again"
+    )
+    assert list((small_disk / "results").iterdir()) == []
+    filler.unlink()
+
+
+def free_mb(folder: Path) -> str:
+    """The space free under `folder` as the lines write it."""
+    return f"{shutil.disk_usage(folder).free / 1e6:.3g} MB"
+
+
+def sweep(runs: Path, dataset: Path, *extra, seeds="0 1"):
+    """benchmark.sh's local scheduler: BC on `dataset`, one run at a time, no report."""
+    return subprocess.run(
+        ["bash", str(ROOT / "benchmark.sh"), "--algos", "bc", "--datasets", str(dataset), "--seeds", seeds, "--jobs",
+         "1", "--runs", str(runs), "--no-report", "--", "--device", "cpu", "--epochs", "1", "--steps-per-epoch", "2",
+         "--eval-episodes", "1", "--final-eval-episodes", "1", "--eval-envs", "1", *extra],
+        capture_output=True, text=True, env={**ENV, "PYTHON": sys.executable}, timeout=600,
+    )  # fmt: skip
+
+
+def test_benchmark_says_in_one_line_that_seeds_txt_cannot_be_written(d4rl_file, small_disk):
+    filler = fill(small_disk)
+    proc = sweep(small_disk / "runs", d4rl_file, seeds="0")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert proc.stderr.splitlines() == [
+        f"benchmark.sh: cannot write {small_disk / 'runs' / 'seeds.txt'} ({free_mb(small_disk)} free there): "
+        "free space and run again"
+    ]
+    assert list((small_disk / "runs").iterdir()) == []
+    filler.unlink()
