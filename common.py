@@ -12,6 +12,7 @@ with a one-line message; the scripts print it and exit with status 1.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import functools
 import gc
 import hashlib
@@ -21,6 +22,7 @@ import logging
 import math
 import os
 import re
+import shutil
 import signal
 import socket
 import sys
@@ -202,6 +204,13 @@ def download(
                     out.write(chunk)
                     bar.update(len(chunk))
         except (http.client.IncompleteRead, ConnectionError, socket.timeout, OSError) as err:
+            if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):  # what arrived stays in part
+                got, free = part.stat().st_size, shutil.disk_usage(part.parent).free
+                to_come = f"{(total - got) / 1e6:.3g} MB still to come, " if total else ""
+                raise DatasetError(
+                    f"{err.strerror.lower()} writing {part} ({to_come}{free / 1e6:.3g} MB free there): free space, "
+                    "then run again to resume the download"
+                ) from None
             raise DatasetError(
                 f"download of {url} interrupted at {part.stat().st_size} bytes ({type(err).__name__}); "
                 f"run again to resume from {part}"
