@@ -41,7 +41,7 @@ class Args:
     deterministic: bool = False
     """deterministic CUDA kernels: a resumed run equals an uninterrupted one on cuda too (docs/sweeps.md)"""
     precision: Literal["fp32", "bf16", "auto"] = "fp32"
-    """bf16: autocast matmuls to bfloat16 (loss, weights, optimizer stay fp32); auto: bf16 where the device has it"""
+    """bf16: autocast matmuls to bfloat16, loss and optimizer in fp32; auto: bf16 where the hardware has it"""
     epochs: int = 100
     """training epochs"""
     steps_per_epoch: int = 1000

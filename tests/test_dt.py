@@ -495,6 +495,7 @@ def test_a_resumed_run_keeps_the_precision_it_began_with(monkeypatch, d4rl_file,
     with pytest.raises(dt.Stopped):
         dt.main(tiny_args(dt, d4rl_file, tmp_path / "run", precision="auto"))
     monkeypatch.setattr(dt.Run, "save_checkpoint", save_checkpoint)
+    dt.Run.current.lock_file.close()  # the folder's lock, which the stopped process would give up as it exits
     config = lambda: json.loads((tmp_path / "run" / "config.json").read_text())  # noqa: E731
     assert config()["precision"] == "bf16"
     fake_cpu(monkeypatch)  # the other machine
