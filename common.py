@@ -1292,16 +1292,22 @@ class BatchedEnvs:
 
     def save_video(self, path: Path) -> Path | None:
         """Write env 0's episode recorded since the last call to `path` (.mp4, atomically); None if none."""
-        import imageio
+        import imageio.v3
 
         frames, fps = self._call("frames", [()] * max(1, len(self.workers)))[0]
         if not frames:
             return None
         path.parent.mkdir(parents=True, exist_ok=True)
+        # encoded first (through imageio's temporary file): ffmpeg writing to a full disk only prints and leaves a
+        # truncated video, where the write of its bytes fails with ENOSPC, which the scripts report in one line
+        video = imageio.v3.imwrite("<bytes>", frames, extension=".mp4", fps=fps, macro_block_size=1, plugin="FFMPEG")
         tmp = path.with_name(path.stem + ".tmp" + path.suffix)
         try:
-            imageio.mimwrite(tmp, frames, fps=fps, macro_block_size=1)
+            tmp.write_bytes(video)
             os.replace(tmp, path)
+        except OSError as err:
+            err.filename = str(path)
+            raise
         finally:
             tmp.unlink(missing_ok=True)
         return path

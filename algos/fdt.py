@@ -690,16 +690,26 @@ def no_space(err: OSError, run_dir) -> str:
     needed where known (save_atomic's writes), the space free there, and what to do."""
     where = (Path(err.filename).parent if err.filename else Path(run_dir or "runs")).absolute()
     free = shutil.disk_usage(next(p for p in (where, *where.parents) if p.exists())).free
-    needed = f"{err.needed / 1e6:.3g} MB needed, " if hasattr(err, "needed") else ""
+    needed = f"{size(err.needed)} needed, " if hasattr(err, "needed") else ""
     return (
         f"{err.strerror.lower()} writing {err.filename or 'the output of the run (its log)'} ({needed}"
-        f"{free / 1e6:.3g} MB free there): free space, then run it again (--resume continues a run)"
+        f"{size(free)} free there): free space, then run it again (--resume continues a run)"
     )
 
 
-def out_of_memory(err: BaseException, args) -> str:
+def size(n: float) -> str:
+    """A size in three figures at most: 950 B, 12.3 kB, 3.26 MB, 1.5 GB."""
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 999.5:
+            return f"{n:.3g} {unit}"
+        n /= 1000
+    return f"{n:.3g} TB"
+
+
+def out_of_memory(err: BaseException, flags: dict) -> str:
     """The line of a run out of memory: where (its traceback's functions: loading the data, evaluating, else
-    training), what it asked for, and the flag that sets that size, with its value."""
+    training), what it asked for, and the flag that sets that size, with its value (`flags`: as the run resolved
+    them)."""
     gpu = isinstance(err, torch.cuda.OutOfMemoryError)
     asked = re.search(r"allocate ([\d.]+) (\w+)", str(err), re.IGNORECASE)  # numpy's, torch's CPU and CUDA messages
     if asked:
@@ -708,10 +718,10 @@ def out_of_memory(err: BaseException, args) -> str:
     if "load_dataset" in where:
         doing, advice = "loading the data", "run fewer at once (benchmark.sh's JOBS), or give the run more memory"
     elif where & {"evaluate", "make_envs"}:
-        doing, advice = "evaluating", f"lower --eval-envs {args.eval_envs} (fewer envs play the same episodes)"
+        doing, advice = "evaluating", f"lower --eval-envs {flags['eval_envs']} (fewer envs play the same episodes)"
     else:
-        steps = f" x --context-len {args.context_len}" if hasattr(args, "context_len") else ""
-        doing, advice = "training", f"lower --batch-size {args.batch_size}{steps}"
+        steps = f" x --context-len {flags['context_len'] or 'default'}" if "context_len" in flags else ""
+        doing, advice = "training", f"lower --batch-size {flags['batch_size']}{steps}"
     asked = f" (asked for {asked})" if asked else ""
     shared = ", or RUNS_PER_GPU where runs share the GPU" if gpu else ""
     return f"out of {'GPU ' if gpu else ''}memory {doing}{asked}: {advice}{shared}"
@@ -1127,7 +1137,8 @@ if __name__ == "__main__":
         if isinstance(err, OSError) and err.errno in DISK_FULL:  # the run's files, a video, its log
             line, code = no_space(err, cli_args.run_dir), DISK_FULL_EXIT
         elif isinstance(err, (MemoryError, torch.cuda.OutOfMemoryError)) or "allocate memory" in str(err):
-            line, code = out_of_memory(err, cli_args), 1  # torch's CPU allocator's and MuJoCo's errors say so
+            flags = getattr(Run.current, "config", None) or asdict(cli_args)  # the run's, resolved (DT's K)
+            line, code = out_of_memory(err, flags), 1  # torch's CPU allocator and MuJoCo say "allocate memory"
         else:
             raise
         Run.current.fail(line, code) if Run.current else exit_error(line, code)

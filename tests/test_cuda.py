@@ -136,3 +136,24 @@ def test_a_gpu_ordinal_past_the_last_is_one_line(d4rl_file, tmp_path):
     result = run_script("bc", "--dataset", d4rl_file, "--device", f"cuda:{ordinal}", "--run-dir", tmp_path / "run")
     assert_one_error_line(result, f"torch sees {ordinal} GPU(s)")
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("algo", ["bc", "dt"])
+def test_a_batch_too_large_for_the_gpu_is_one_line_naming_the_flag_and_the_checkpoint_stays(algo, d4rl_file, tmp_path):
+    """Resumed after epoch 1 with --batch-size 10^11: its indices alone take terabytes, more than any GPU holds."""
+    folder, batch = tmp_path / "run", 10**11
+    run(command(algo, d4rl_file, folder, "--device", "cuda", epochs=1))
+    (folder / "summary.json").unlink()
+    checkpoint = (folder / "checkpoint.pt").read_bytes()
+    too_large = command(algo, d4rl_file, folder, "--device", "cuda", "--resume", "--batch-size", str(batch))
+    resumed = subprocess.run(too_large, capture_output=True, text=True, env=ENV, timeout=600)
+    assert resumed.returncode == 1, resumed.stderr[-3000:]
+    assert "Traceback" not in resumed.stderr
+    errors = [line for line in resumed.stderr.replace("\r", "\n").splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and errors[0].startswith("error: out of GPU memory training (asked for "), errors
+    steps = " x --context-len 5" if FAMILY[algo] == "dt" else ""
+    assert errors[0].endswith(
+        f"): lower --batch-size {batch}{steps}, or RUNS_PER_GPU where runs share the GPU; the last good checkpoint is "
+        f"{folder / 'checkpoint.pt'}"
+    )
+    assert (folder / "checkpoint.pt").read_bytes() == checkpoint

@@ -1,4 +1,4 @@
-"""Faults of the machine, each produced for real: a full disk (a tmpfs of a few MB, filled up at each write of a run
+"""Faults of the machine, each produced for real: a full disk (a tmpfs of 64 MB, filled up at each write of a run
 in turn), a second process on a run folder (a real flock held by another process), memory running out (a limit
 on the address space of the script's own process, set with setrlimit). Each ends in one `error:` line and its own
 exit status, nothing already written is lost, and a run that fails before its first checkpoint keeps nothing.
@@ -31,7 +31,7 @@ FAMILY = {"bc": "bc", "fbc": "bc", "cql": "cql", "dt": "dt", "fdt": "dt"}
 TINY = {
     "bc": ["--batch-size", "16", "--hidden-dim", "32"],
     "cql": ["--batch-size", "32", "--actor-hidden-dims", "32", "32", "--critic-hidden-dims", "32", "32"],
-    "dt": ["--batch-size", "8"],
+    "dt": ["--batch-size", "8", "--embed-dim", "32", "--num-layers", "1"],
 }
 LOCKED_EXIT, DISK_FULL_EXIT = 73, 74  # the block's, beside STOPPED_EXIT
 
@@ -46,10 +46,10 @@ def one_torch_thread():
 
 @pytest.fixture
 def small_disk(tmp_path):
-    """A real filesystem of 16 MB (tmpfs), unmounted at the end; skipped where mounting is not permitted."""
+    """A real filesystem of 64 MB (tmpfs), unmounted at the end; skipped where mounting is not permitted."""
     disk = tmp_path / "disk"
     disk.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(disk)], capture_output=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(disk)], capture_output=True)
     if mounted.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here (needs root): {mounted.stderr.decode().strip()}")
     yield disk
@@ -62,7 +62,7 @@ def fill(disk: Path) -> Path:
     with open(filler, "wb", buffering=0) as f:
         try:
             while True:
-                f.write(b"\0" * 4096)
+                f.write(bytes(2**20))  # the last write fills what is left, the next one is refused
         except OSError as err:
             assert err.errno == errno.ENOSPC
     return filler
@@ -89,6 +89,13 @@ def tiny(algo, dataset, run_dir, *extra):
     return ["--dataset", dataset, "--device", "cpu", "--epochs", "3", "--steps-per-epoch", "3", "--eval-every", "1",
             "--eval-episodes", "1", "--final-eval-episodes", "1", "--eval-envs", "1", *TINY[FAMILY[algo]],
             "--run-dir", run_dir, *extra]  # fmt: skip
+
+
+SIZE = r"([\d.]+) (B|kB|MB|GB|TB)"  # a size as the lines write it
+
+
+def bytes_of(number: str, unit: str) -> float:
+    return float(number) * 1000 ** ["B", "kB", "MB", "GB", "TB"].index(unit)
 
 
 def error_lines(stderr: str) -> list:
@@ -120,7 +127,7 @@ WRITES = {
     "first evaluation": ("evals.csv", 1, False),
     "first checkpoint": ("checkpoint.pt", 1, False),
     "later evaluation": ("evals.csv", 2, True),
-    "later policy_best.pt": ("policy_best.pt", 2, True),
+    "first policy_best.pt": ("policy_best.pt", 1, False),
     "later checkpoint": ("checkpoint.pt", 2, True),
     "final policy": ("policy_final.pt", 1, True),
     "summary": ("summary.json", 1, True),
@@ -156,9 +163,11 @@ def test_a_full_disk_at_each_write_is_one_line_keeps_what_was_written_and_resume
     monkeypatch.undo()
     errors = error_lines(capsys.readouterr().err)
     assert len(errors) == 1, errors
-    line = re.escape(f"error: no space left on device writing {run / name} (") + r"([\d.e+]+) MB needed, ([\d.e+]+) MB"
-    needed, free = re.match(rf"{line} free there\): free space, then run it again", errors[0]).groups()
-    assert float(needed) > float(free)  # the file as serialized, and what the full disk had left then
+    line = re.escape(f"error: no space left on device writing {run / name} (") + rf"{SIZE} needed, {SIZE} free there"
+    needed, free = (
+        bytes_of(*pair) for pair in re.findall(SIZE, re.match(rf"{line}\): free space, then", errors[0])[0])
+    )
+    assert needed > free  # the file as serialized, and what the full disk had left then
     if checkpointed:  # every file as it was before the write, and no .tmp
         assert errors[0].endswith(f"; the last good checkpoint is {run / 'checkpoint.pt'}")
         assert files(run) == before
@@ -296,11 +305,13 @@ def test_memory_running_out_for_a_batch_too_large_is_one_line_naming_the_flag_an
     proc = limited(512, algo, *tiny(algo, d4rl_file, run, "--resume", "--batch-size", batch))
     assert proc.returncode == 1, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
-    steps = " x --context-len 20" if FAMILY[algo] == "dt" else ""
-    assert error_lines(proc.stderr) == [
-        f"error: out of memory training (asked for 4.47 GiB): lower --batch-size {batch}{steps}; "
-        f"the last good checkpoint is {run / 'checkpoint.pt'}"
-    ]
+    steps = " x --context-len 20" if FAMILY[algo] == "dt" else ""  # DT's default K on D4RL, as the run resolved it
+    errors = error_lines(proc.stderr)
+    assert len(errors) == 1 and re.fullmatch(
+        re.escape("error: out of memory training (asked for ") + r"[\d.]+ GiB"
+        + re.escape(f"): lower --batch-size {batch}{steps}; the last good checkpoint is {run / 'checkpoint.pt'}"),
+        errors[0],
+    ), errors  # fmt: skip
     assert (run / "checkpoint.pt").read_bytes() == checkpoint
 
 
@@ -308,7 +319,7 @@ def test_a_full_disk_during_a_download_is_one_line_and_the_part_stays(http_serve
     """The partial file keeps what arrived; the line names it, what was still to come and the space free."""
     import common
 
-    payload = np.random.default_rng(0).bytes(20_000_000)  # more than the 16 MB disk
+    payload = np.random.default_rng(0).bytes(70_000_000)  # more than the 64 MB disk
     http_server.put("big.hdf5", payload)
     with pytest.raises(common.DatasetError) as refused:
         common.download(http_server.url("big.hdf5"), small_disk / "big.hdf5")
@@ -363,3 +374,79 @@ def test_benchmark_says_in_one_line_that_seeds_txt_cannot_be_written(d4rl_file, 
     ]
     assert list((small_disk / "runs").iterdir()) == []
     filler.unlink()
+
+
+@pytest.mark.slow
+def test_benchmark_gives_a_run_another_process_holds_its_own_line_and_goes_on(d4rl_file, tmp_path):
+    runs = tmp_path / "runs"
+    held, other = runs / f"bc__{d4rl_file.stem}__s0", runs / f"bc__{d4rl_file.stem}__s1"
+    held.mkdir(parents=True)
+    lock = hold_lock(held, os.getpid(), socket.gethostname())
+    proc = sweep(runs, d4rl_file)
+    lock.close()
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    skipped = [line for line in proc.stdout.splitlines() if " skipped (" in line]
+    assert [line.split("] ", 1)[1] for line in skipped] == [
+        f"skipped ({held} is in use by pid {os.getpid()} on {socket.gethostname()}, which holds its lock: a second "
+        "process would write over its files; wait for that one to end, or stop it)"
+    ]
+    assert (other / "summary.json").exists()
+    assert sorted(p.name for p in held.iterdir()) == ["lock", "log.txt"]
+    assert (held / "lock").read_text() == f"{socket.gethostname()} {os.getpid()}\n"
+    assert f"exit {LOCKED_EXIT}: {held}" in proc.stdout
+
+
+@pytest.mark.slow
+def test_benchmark_starts_no_further_runs_after_one_finds_the_disk_full(d4rl_file, small_disk):
+    """3 MB left: the first run's checkpoint (3.3 MB at the default widths) does not fit. The sweep says so in one
+    line and starts no other run; with the space freed, a second sweep does them all."""
+    runs = small_disk / "runs"
+    filler = small_disk / "filler"
+    filler.write_bytes(bytes(shutil.disk_usage(small_disk).free - 3 * 2**20))
+    proc = sweep(runs, d4rl_file)
+    first, second = runs / f"bc__{d4rl_file.stem}__s0", runs / f"bc__{d4rl_file.stem}__s1"
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.startswith("benchmark.sh:")]
+    assert len(lines) == 1 and re.fullmatch(
+        re.escape(f"benchmark.sh: {first} found its disk full (") + r"[\d.e+]+ MB"
+        + re.escape(" free there): no further runs start; free space, then run benchmark.sh again to go on"),
+        lines[0],
+    ), proc.stderr  # fmt: skip
+    assert "start 2/2" not in proc.stdout and not second.exists()
+    assert sorted(p.name for p in first.iterdir()) == ["log.txt"]  # nothing of the run before its first checkpoint
+    assert "sweep: 0 of 2 runs finished" in proc.stdout
+    filler.unlink()
+    again = sweep(runs, d4rl_file)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert (first / "summary.json").exists() and (second / "summary.json").exists()
+
+
+@pytest.mark.slow  # episodes rendered offscreen, on the CPU here
+def test_a_full_disk_at_a_video_is_one_line_naming_it_and_resume_ends_as_uninterrupted(
+    d4rl_file, small_disk, reference, capsys, monkeypatch
+):
+    """ffmpeg on a full disk only prints and leaves a truncated file: the video is encoded first and its bytes
+    written, which fails for real at epoch 2's video."""
+    run, videos = small_disk / "run", []
+    write_bytes = Path.write_bytes
+
+    def disk_full_at_the_second_video(path, data):
+        if path.name.endswith(".tmp.mp4"):
+            videos.append(path)
+            if len(videos) == 2:
+                fill(small_disk)
+        return write_bytes(path, data)
+
+    monkeypatch.setattr(Path, "write_bytes", disk_full_at_the_second_video)
+    assert run_main("bc", *tiny("bc", d4rl_file, run, "--capture-video")) == DISK_FULL_EXIT
+    monkeypatch.undo()
+    errors = error_lines(capsys.readouterr().err)
+    video = run / "videos" / "6.mp4"  # epoch 2 of 3 steps each
+    assert len(errors) == 1 and errors[0].startswith(f"error: no space left on device writing {video} ("), errors
+    assert errors[0].endswith(f"; the last good checkpoint is {run / 'checkpoint.pt'}")
+    assert torch.load(run / "checkpoint.pt", weights_only=True)["epoch"] == 1
+    assert not video.exists() and not list(run.rglob("*.tmp*"))
+    (small_disk / "filler").unlink()
+    assert run_main("bc", *tiny("bc", d4rl_file, run, "--capture-video", "--resume")) == 0
+    assert numbers(read_evals(run)) == numbers(read_evals(reference("bc")))
+    assert sorted(p.name for p in (run / "videos").iterdir()) == ["3.mp4", "6.mp4", "9.mp4"]

@@ -25,7 +25,7 @@ PAIRS = {"fbc": "bc", "fdt": "dt"}  # a filtered variant: its pair's limits plus
 # the method part's length, the training loop's first line and main's length, at most
 LIMITS = {"bc": (240, 200, 120), "cql": (480, 420, 120), "dt": (485, 430, 120)}
 # the block is what does not depend on the algorithm (docs/development.md#the-layout-of-an-algorithm-file)
-BLOCK_LINES = 626
+BLOCK_LINES = 637
 
 
 def split(source: str) -> tuple[str, str]:
