@@ -247,7 +247,7 @@ def measure(groups: dict, at_once: int, gpus: list[str], python: str, threads: i
     (its share of the cores and threads, its GPU). While real measurements remain running and none is left to
     start, the free slots run copies of one, so that every measurement shares the machine as in the sweep."""
     cpus = sorted(os.sched_getaffinity(0))
-    per_slot = max(len(cpus) // at_once, 1)
+    per_slot = min(len(cpus) // at_once, threads)  # 0: more runs than cores, none pinned (as benchmark.sh does)
     queue, running, results, done = list(groups), {}, {}, 0
     env = {k: v for k, v in os.environ.items() if k != "MUJOCO_EGL_DEVICE_ID"}
     env.update(PYTHONUNBUFFERED="1", WANDB_MODE="disabled", CUDA_DEVICE_ORDER="PCI_BUS_ID")
@@ -261,6 +261,7 @@ def measure(groups: dict, at_once: int, gpus: list[str], python: str, threads: i
         if gpus:
             slot_env["CUDA_VISIBLE_DEVICES"] = gpus[slot % len(gpus)]
         share = cpus[slot * per_slot : (slot + 1) * per_slot] if (at_once > 1 or threads < len(cpus)) else []
+        share = share if per_slot else []
         command = [python, __file__, "probe", str(folder / "result.json"), "--", *words[1:]]
         log = open(folder / "log.txt", "w")
         process = subprocess.Popen(
@@ -371,6 +372,7 @@ def main(argv: list[str]) -> None:
         + f"; runs at once: {', '.join(str(j) for j, _ in plans.values())}"
     )
     tmp = Path(tempfile.mkdtemp(prefix="benchmark-estimate-"))
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit("benchmark.sh --estimate: stopped; nothing was written"))
     try:
         measured = {}
         for plan, (at_once, threads) in plans.items():
@@ -407,4 +409,7 @@ if __name__ == "__main__":
         assert separator == "--", "estimate.py probe OUT -- SCRIPT FLAGS"
         probe(Path(out), script, flags)
     else:
-        main(sys.argv[1:])
+        try:
+            main(sys.argv[1:])
+        except KeyboardInterrupt:
+            sys.exit("benchmark.sh --estimate: interrupted; nothing was written")

@@ -186,9 +186,9 @@ def test_the_eta_line_takes_the_estimate_scaled_by_the_finished_runs(tmp_path):
 # Full suite: real measurements
 # ---------------------------------------------------------------------------------------------------------------------
 
-BUDGETS = {  # ~40 s a run on a 2-core CPU; evaluation a small share, as early falls end the real episodes sooner
+BUDGETS = {  # 30-60 s a run on one core; evaluation a small share, as early falls end the real episodes sooner
     "bc": ["--epochs", "8", "--steps-per-epoch", "1500"],
-    "dt": ["--epochs", "4", "--steps-per-epoch", "100", "--batch-size", "64"],
+    "dt": ["--epochs", "3", "--steps-per-epoch", "100", "--batch-size", "64"],
 }
 FEW_EPISODES = ["--eval-every", "100", "--eval-episodes", "1", "--final-eval-episodes", "1", "--eval-envs", "1"]
 
@@ -198,24 +198,31 @@ def clock(stamp: str) -> int:
     return 3600 * h + 60 * m + s
 
 
-@pytest.mark.slow  # an estimate, then the sweep it estimates
+@pytest.mark.slow  # an estimate, the sweep it estimates, and the estimate again
 @pytest.mark.parametrize("algo", sorted(BUDGETS))
 def test_each_runs_projection_and_the_sweeps_are_within_30_percent_of_the_sweep(algo, tmp_path, d4rl_file):
+    """The projection is the mean of an estimate just before the sweep and one just after it (into another runs
+    folder): on shared cores a load that rises or falls during the sweep moves both alike."""
     env = {"ALGOS": algo, "DATASETS": str(d4rl_file), "SEEDS": "0 1", "JOBS": "1", "RUNS": str(tmp_path / "runs"),
-           "RESULTS": str(tmp_path / "results")}  # fmt: skip
+           "RESULTS": str(tmp_path / "results"), "OMP_NUM_THREADS": "1"}  # fmt: skip  # one thread: less hurt by load
     flags = ["--", *BUDGETS[algo], *FEW_EPISODES, "--device", "cpu"]
-    est = bench("--estimate", *flags, cwd=tmp_path, env=env)
-    assert est.returncode == 0, est.stdout + est.stderr
+
+    def estimate_now(name, runs):
+        est = bench("--estimate", *flags, cwd=tmp_path, env={**env, "RESULTS": str(tmp_path / name), "RUNS": runs})
+        assert est.returncode == 0, est.stdout + est.stderr
+        assert len([line for line in est.stdout.splitlines() if "] measured " in line]) == 1  # the seeds share one
+        return {Path(d).name: s for d, s in json.loads((tmp_path / name / "estimate.json").read_text())["runs"].items()}
+
+    before = estimate_now("before", env["RUNS"])
     assert not (tmp_path / "runs").exists()  # nothing of the sweep's is written
-    assert len([line for line in est.stdout.splitlines() if "] measured " in line]) == 1  # the seeds share one
-    projected = json.loads((tmp_path / "results" / "estimate.json").read_text())
     sweep = bench("--no-report", *flags, cwd=tmp_path, env=env)
     assert sweep.returncode == 0, sweep.stdout + sweep.stderr
-    starts = dict(re.findall(r"^\[(\S+)\] start \d+/2 (\S+)", sweep.stdout, re.M)[i][::-1] for i in range(2))
-    ends = {d: t for t, d in re.findall(r"^\[(\S+)\] done \d/2.*; (\S+) exit 0$", sweep.stdout, re.M)}
-    ratios = {Path(d).name: (clock(ends[d]) - clock(starts[d])) / projected["runs"][d] for d in starts}
-    took = int(re.search(r"finished in (\d+)s", sweep.stdout)[1])
-    ratios["sweep"] = took / projected["sweep"]["wall_s"]
+    after = estimate_now("after", str(tmp_path / "runs-after"))  # its own runs are finished: the same list elsewhere
+    projected = {name: (s + after[name]) / 2 for name, s in before.items()}
+    starts = {Path(d).name: t for t, d in re.findall(r"^\[(\S+)\] start \d+/2 (\S+)", sweep.stdout, re.M)}
+    ends = {Path(d).name: t for t, d in re.findall(r"^\[(\S+)\] done \d/2.*; (\S+) exit 0$", sweep.stdout, re.M)}
+    ratios = {name: (clock(ends[name]) - clock(starts[name])) / projected[name] for name in starts}
+    ratios["sweep"] = int(re.search(r"finished in (\d+)s", sweep.stdout)[1]) / sum(projected.values())  # 1 at once
     print(f"{algo}: measured / projected: " + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items()))
     assert all(0.7 <= r <= 1.3 for r in ratios.values()), ratios
     eta = re.search(r"^\[\S+\] done 1/2, \S+ run-hours left, ETA \d\d:\d\d \(1 at once\); ", sweep.stdout, re.M)
