@@ -3,8 +3,9 @@ pytest): prints numbers and ratios measured in one run, and the CPU with its tor
 
     python benchmarks/bench_defaults.py [--rounds 5] [--skip-threads]
 
-1. Adam `fused=True` (bc.py, cql.py, dt.py) vs torch's default (foreach): the whole training step of BC
-   (batch 100), DT (batch 64, K = 20, fp32) and CQL (batch 256, Hopper shapes), in interleaved rounds.
+1. Adam `fused=True` (bc.py, cql.py, dt.py) vs torch's default (on the CPU a loop over the parameters): the
+   whole training step of BC (batch 100), DT (batch 64, K = 20, fp32) and CQL (batch 256, Hopper shapes), in
+   interleaved rounds.
 2. bc.py's `clip_grad_norm_` (dot products) vs `nn.utils.clip_grad_norm_`, inside BC's step.
 3. --precision: DT's step in fp32 and bf16, and what `auto` picks (dt.py's `resolve_precision`).
 4. Threads: two runs at once (benchmark.sh's JOBS=2 on 2 cores) with `cores / runs` threads each, as
@@ -163,7 +164,7 @@ def main():
     torch.manual_seed(0)
     print(f"in this process: {torch.get_num_threads()} torch threads")
     compare(
-        "BC step, batch 100", {"fused Adam": bc_step(data), "foreach Adam": bc_step(data, fused=False)}, args.rounds
+        "BC step, batch 100", {"fused Adam": bc_step(data), "default Adam": bc_step(data, fused=False)}, args.rounds
     )
     compare(
         "BC step, gradient clip",
@@ -175,14 +176,14 @@ def main():
     )
     compare(
         "CQL update, batch 256",
-        {"fused Adam": cql_step(data), "foreach Adam": cql_step(data, fused=False)},
+        {"fused Adam": cql_step(data), "default Adam": cql_step(data, fused=False)},
         args.rounds,
     )
     compare(
         "DT step, batch 64, K 20",
         {
             "fused AdamW, fp32": dt_step(data),
-            "foreach AdamW, fp32": dt_step(data, fused=False),
+            "default AdamW, fp32": dt_step(data, fused=False),
             "fused AdamW, bf16": dt_step(data, precision="bf16"),
         },
         max(args.rounds // 2, 1),
