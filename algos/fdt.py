@@ -906,6 +906,12 @@ class Run:
         self.dir.mkdir(parents=True, exist_ok=True)
         if self.lock_file is None:
             self.lock()
+        try:  # the holder named in a second process's line
+            self.lock_file.truncate(0)
+            self.lock_file.write(f"{socket.gethostname()} {os.getpid()}\n".encode())
+        except OSError as err:  # a full disk: the line names the file
+            err.filename = str(self.dir / "lock")
+            raise
         self.config = {
             **asdict(self.args),
             "device": str(self.device),  # the device used, --device's default resolved
@@ -941,7 +947,8 @@ class Run:
 
     def lock(self) -> None:
         """Hold the folder's `lock` file while this process lives (flock: the kernel drops it when the process ends,
-        killed or not), with this host and pid in it; a folder another process holds is one line, nothing written."""
+        killed or not); a folder another process holds is one line, nothing written. `start` writes this host and
+        pid into it, so that a refusal before then leaves the file as it was."""
         self.lock_file = open(self.dir / "lock", "a+b", buffering=0)  # unbuffered: a write is done or refused at once
         try:
             fcntl.flock(self.lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -951,12 +958,6 @@ class Run:
             exit_error(f"{self.dir} is in use by pid {pid} on {host}, which holds its lock: a second process would "
                        "write over its files; wait for that one to end, or stop it", LOCKED_EXIT)  # fmt: skip
         Run.current = self  # the folder is this run's: a fault from here on is its `fail`
-        try:
-            self.lock_file.truncate(0)
-            self.lock_file.write(f"{socket.gethostname()} {os.getpid()}\n".encode())
-        except OSError as err:  # a full disk: the line names the file
-            err.filename = str(self.dir / "lock")
-            raise
 
     def fail(self, message: str, code: int = 1):
         """End the run with one error line and exit status `code`. Its last checkpoint stays; before the first one
