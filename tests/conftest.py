@@ -6,6 +6,7 @@
   (6 demos x 15 steps; demos 1, 3, 4, 5 successful, some with reward back to 0). Session-scoped.
 - `robomimic_dense_file`: the same layout and successes, with shaped rewards in [0, 0.5) on the
   other steps (a low_dim_dense file). Session-scoped.
+  The three are made once per session, by the first pytest-xdist worker that needs one, and shared (`made_once`).
 - `isolated_cache`: D4RL_DATASET_DIR in the test's tmp_path, no environment proxy for 127.0.0.1 and no
   mirror, so that no test touches the user's real cache or a real host (the test_common_*.py files use it on
   every test).
@@ -44,19 +45,40 @@ import pytest
 from fixtures import make_hopper_file, make_lift_file
 
 
+def made_once(tmp_path_factory, folder: str, name: str, make) -> Path:
+    """`make(path)` of `folder/name`, made once for the whole session: under xdist the first worker to ask makes
+    it in the folder all workers share (the one above their own), the others wait on its lock and read it. A
+    robosuite file costs seconds of stepping; each worker making its own would pay them once per worker."""
+    import fcntl
+
+    base = tmp_path_factory.getbasetemp()
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return make(tmp_path_factory.mktemp(folder) / name)
+    path = base.parent / folder / name
+    path.parent.mkdir(exist_ok=True)
+    with open(base.parent / f"{folder}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not path.exists():
+            make(path.with_name(f"{name}.part"))
+            path.with_name(f"{name}.part").rename(path)  # whole or absent: a worker that failed leaves no file
+    return path
+
+
 @pytest.fixture(scope="session")
 def d4rl_file(tmp_path_factory) -> Path:
-    return make_hopper_file(tmp_path_factory.mktemp("d4rl") / "hopper_tiny.hdf5")
+    return made_once(tmp_path_factory, "d4rl", "hopper_tiny.hdf5", make_hopper_file)
 
 
 @pytest.fixture(scope="session")
 def robomimic_file(tmp_path_factory) -> Path:
-    return make_lift_file(tmp_path_factory.mktemp("robomimic") / "lift_tiny.hdf5")
+    return made_once(tmp_path_factory, "robomimic", "lift_tiny.hdf5", make_lift_file)
 
 
 @pytest.fixture(scope="session")
 def robomimic_dense_file(tmp_path_factory) -> Path:
-    return make_lift_file(tmp_path_factory.mktemp("robomimic_dense") / "lift_dense_tiny.hdf5", shaped=True)
+    return made_once(
+        tmp_path_factory, "robomimic_dense", "lift_dense_tiny.hdf5", lambda path: make_lift_file(path, shaped=True)
+    )
 
 
 # ---------------------------------------------------------------------------------------------

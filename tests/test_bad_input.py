@@ -10,6 +10,10 @@ import numpy as np
 import pytest
 from fixtures import d4rl_arrays, make_lift_file, rewrite_object, write_d4rl
 
+# one pytest-xdist worker runs this file (pyproject's --dist loadgroup), so that its module fixture
+# (the bad files, a Lift file stepped in robosuite among them) is made once, not once per worker
+pytestmark = pytest.mark.xdist_group("test_bad_input")
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ["bc", "fbc", "cql", "dt", "fdt"]
 

@@ -18,6 +18,10 @@ import numpy as np
 import pytest
 import torch
 
+# one pytest-xdist worker runs this file (pyproject's --dist loadgroup), so that its module fixture
+# (the tiny trained runs) is made once, not once per worker
+pytestmark = pytest.mark.xdist_group("test_policy")
+
 ROOT = Path(__file__).resolve().parents[1]
 MODULES = {"bc": bc, "fbc": fbc, "cql": cql, "dt": dt, "fdt": fdt}
 SCRIPTS = list(MODULES)

@@ -26,6 +26,10 @@ import report  # noqa: E402
 from reporting.curves import curve  # noqa: E402
 from reporting.runs import classify, load_runs  # noqa: E402
 
+# one pytest-xdist worker runs this file (pyproject's --dist loadgroup), so that its module fixture
+# (the sweep's report) is made once, not once per worker
+pytestmark = pytest.mark.xdist_group("test_report")
+
 PARAMS = {"bc": 270_000, "fbc": 270_000, "dt": 540_000, "fdt": 540_000, "cql": 400_000}  # DT 2x FBC's parameters
 STEPS_PER_S = {"bc": 300.0, "fbc": 300.0, "dt": 100.0, "fdt": 100.0, "cql": 50.0}  # DT 3x FBC's time per step
 

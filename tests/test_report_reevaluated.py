@@ -19,6 +19,10 @@ import report
 from reporting.aggregates import selection_bias
 from reporting.runs import Run
 
+# one pytest-xdist worker runs this file (pyproject's --dist loadgroup), so that its module fixture
+# (the sweep's report) is made once, not once per worker
+pytestmark = pytest.mark.xdist_group("test_report_reevaluated")
+
 T1 = "Table 1: sparsified D4RL, normalized score — "
 T2 = "Table 2: robomimic (MG), success rate — "
 REEVALUATED = "best, re-evaluated on fresh episodes"

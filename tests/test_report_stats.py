@@ -18,6 +18,10 @@ from reporting.aggregates import aggregate_section
 from reporting.runs import load_runs
 from reporting.stats import iqm_per_step, performance_profile, probability_of_improvement
 
+# one pytest-xdist worker runs this file (pyproject's --dist loadgroup), so that its module fixture
+# (the sweep's report) is made once, not once per worker
+pytestmark = pytest.mark.xdist_group("test_report_stats")
+
 SWEEP = {
     ("fbc", "hopper-medium"): [90, 92, 94, 96, 150],
     ("dt", "hopper-medium"): [10, 20, 30, 40, 50],
