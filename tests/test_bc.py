@@ -148,7 +148,11 @@ def test_same_seed_same_numbers_and_other_seed_differs(d4rl_file, tmp_path):
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
 
 
-@pytest.mark.parametrize("name", ["bc", "fbc", "cql", "dt", "fdt"])
+# the flag is set in the bookkeeping block, the same in all five (test_layout.py): DT's and FDT's runs, the
+# costly ones (a default-size transformer playing full episodes), repeat it in the full suite
+@pytest.mark.parametrize(
+    "name", ["bc", "fbc", "cql", *(pytest.param(name, marks=pytest.mark.slow) for name in ("dt", "fdt"))]
+)
 def test_every_script_flushes_subnormal_floats(name, d4rl_file, tmp_path):
     """Subnormal floats (robomimic states near 0 drive weights and Adam's state there) are many times
     slower on x86 CPUs; each script's main turns flushing them to 0 on for its process."""
