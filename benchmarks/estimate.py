@@ -60,6 +60,8 @@ def probe(out: Path, script: str, flags: list[str]) -> None:
     import common
 
     g = runpy.run_path(script, run_name="estimate_probe")  # its definitions; its __main__ block does not run
+    if not {"Args", "main", "Run", "evaluate_policy"} <= g.keys():
+        sys.exit(f"error: {script} is not an algorithm script (no Args, main, Run, evaluate_policy)")
     sweep_args = tyro.cli(g["Args"], args=flags)
     run_dir = out.parent / "run"
     args = tyro.cli(g["Args"], args=[*flags, "--eval-every", str(10**9), "--run-dir", str(run_dir), "--no-track"])
@@ -316,7 +318,7 @@ def progress_line(done: int, total: int, key, m: dict, label: str) -> str:
         f"measured {done}/{total}: {algo} on {fam} ({m['dataset']}, {label}, {m['device']}, {m['threads']} threads): "
         f"{m['grad_steps_per_s']:.3g} grad steps/s after {WARMUP_STEPS} warm-up steps (+{m['warmup_extra_s']:.1f} s), "
         f"evaluation {m['eval_s']:.1f} s, final {m['final_eval_s']:.1f} s at {m['episode_length']} steps an "
-        f"episode, start-up {m['load_s']:.1f} s"
+        f"episode, load {m['load_s']:.1f} s"
     )
 
 

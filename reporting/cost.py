@@ -283,7 +283,7 @@ def estimate_text(e: dict) -> str:
     """What benchmark.sh --estimate prints: the table, which runs were measured, the sweep line, and the choice of
     RUNS_PER_GPU or the SLURM --time where they apply."""
     slurm = e["launcher"] == "slurm"
-    head = ["run", "grad steps/s", "s / eval", "s final eval", "start-up s", "h / run", "runs", "run-hours"]
+    head = ["run", "grad steps/s", "s / eval", "s final eval", "load s", "h / run", "runs", "run-hours"]
     lines = [head + (["requeues"] if slurm else [])]
     for r in e["rows"]:
         name = " ".join(x for x in (r["algo"].upper(), r["dataset"], r["setting"]) if x)
@@ -303,7 +303,8 @@ def estimate_text(e: dict) -> str:
         f"Measured on {e['machine']}" + (f" with GPUs {' '.join(e['gpus'])}" if e["gpus"] else "") + f": {measured}."
         " Rows marked * take the measurement of their algorithm (FBC: BC's, FDT: DT's, the same networks and"
         " budgets plus a filter) on a dataset of the same env family. Evaluation: each episode bounded by its full"
-        " length (1000 steps on D4RL, the horizon on robomimic), as an untrained policy falls early.",
+        " length (1000 steps on D4RL, the horizon on robomimic), as an untrained policy falls early. Load: the"
+        " start-up (imports, data, evaluation envs) and the shutdown.",
         "sweep"
         + (f" (RUNS_PER_GPU={e['runs_per_gpu']})" if e["runs_per_gpu"] else "")
         + f": {s['runs']} runs ({e['finished']} finished already), {hours(s['run_hours'] * 3600)} run-hours, "

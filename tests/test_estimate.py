@@ -127,7 +127,7 @@ def test_the_table_and_estimate_json_hold_every_row_run_and_the_sweep(tmp_path):
     assert short["slurm"]["requeues"] == 2 and short["sweep"]["wall_s"] == pytest.approx(per_run)
     text = cost.estimate_text(e).splitlines()
     head = [c.strip() for c in text[0].split("|")[1:-1]]
-    assert head == ["run", "grad steps/s", "s / eval", "s final eval", "start-up s", "h / run", "runs", "run-hours",
+    assert head == ["run", "grad steps/s", "s / eval", "s final eval", "load s", "h / run", "runs", "run-hours",
                     "requeues"]  # fmt: skip
     assert text[2].split("|")[1].strip() == "BC hopper-medium-replay" and text[3].split("|")[1].strip().endswith("*")
     assert any(line.startswith("sweep: 12 runs (0 finished already), ") for line in text)
@@ -215,7 +215,7 @@ def test_each_runs_projection_and_the_sweeps_are_within_30_percent_of_the_sweep(
 
     before = estimate_now("before", env["RUNS"])
     assert not (tmp_path / "runs").exists()  # nothing of the sweep's is written
-    sweep = bench("--no-report", *flags, cwd=tmp_path, env=env)
+    sweep = bench("--no-report", *flags, cwd=tmp_path, env=env, timeout=1800)  # shared cores: up to 10x slower
     assert sweep.returncode == 0, sweep.stdout + sweep.stderr
     after = estimate_now("after", str(tmp_path / "runs-after"))  # its own runs are finished: the same list elsewhere
     projected = {name: (s + after[name]) / 2 for name, s in before.items()}
