@@ -58,8 +58,7 @@
 #                                one line counts the runs found, re-evaluated and skipped, and why; finding
 #                                no finished run is an error that names the folders looked for
 #             --dry-run          print the commands that would run, run nothing
-#             --estimate         run nothing: measure what the runs cost here (a table, the sweep's wall-clock, with
-#                                slurm each task's --time) into $RESULTS/estimate.json; a sweep then prints its ETA
+#             --estimate         run nothing: measure the runs' cost here, their wall-clock (docs/sweeps.md#how-long-a-sweep-takes-estimate)
 #             --no-report        do not run report.py at the end
 #   Everything after `--` is passed to every script, after the profile's flags (so it overrides its
 #   budget), except what a run folder's name says (--reward, --top-percent, --context-len,
@@ -601,8 +600,7 @@ run_one() {  # index slot: run RUN_CMDS[index] on the slot's cores and GPU; its 
     rc=$?
     echo "$rc" > "$STATUS_DIR/$i"
     case "$rc" in "$LOCKED_EXIT") echo "[$(date '+%T')] skipped ($(tail -n 1 "${RUN_DIRS[$i]}/log.txt" | sed 's/^error: //'))"; return "$rc" ;; "$DISK_FULL_EXIT") echo "benchmark.sh: ${RUN_DIRS[$i]} found its disk full ($(df -P "${RUN_DIRS[$i]}" | awk 'NR == 2 {printf "%.3g MB", $4 * 1024 / 1e6}') free there): no further runs start; free space, then run benchmark.sh again to go on" >&2 ;; esac
-    "$PYTHON" -c 'import sys; sys.path.insert(0, sys.argv[1]); from reporting.cost import eta_main; eta_main(sys.argv[2:])' \
-        "$HERE" "$STATUS_DIR" "$sweep_start" "$JOBS" "$RESULTS/estimate.json" "$i" -- "${RUN_DIRS[@]}" || echo "[$(date '+%T')] done ($rc) ${RUN_DIRS[$i]}"
+    "$PYTHON" -c 'import sys; sys.path.insert(0, sys.argv[1]); from reporting.cost import eta_main; eta_main(sys.argv[2:])' "$HERE" "$STATUS_DIR" "$sweep_start" "$JOBS" "$RESULTS/estimate.json" "$i" -- "${RUN_DIRS[@]}" || echo "[$(date '+%T')] done ($rc) ${RUN_DIRS[$i]}"
     return "$rc"
 }
 
