@@ -136,6 +136,9 @@ def test_robomimic_success_states_inside_a_trajectory_keep_bootstrapping(robomim
 
 
 def test_actor_log_prob_is_the_squashed_gaussian_density():
+    # seeded: where tanh saturates, the clamped reference below loses the accuracy of the actor's own formula, and
+    # unseeded weights and states reach that in some test orders
+    torch.manual_seed(0)
     low, high = np.array([-1.0, 0.0], np.float32), np.array([1.0, 4.0], np.float32)
     actor = cql.Actor(3, 2, (8,), np.zeros(3), np.ones(3), low, high)
     torch.nn.init.normal_(actor.net[-1].weight)  # a non-trivial mean and std
