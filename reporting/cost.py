@@ -213,6 +213,11 @@ def hours(seconds: float) -> str:
     return f"{h:.0f}" if h >= 10 else f"{h:.1f}" if h >= 0.1 else f"{h:.2f}"
 
 
+def number(x: float) -> str:
+    """3 significant digits, without an exponent: 0.117, 34.2, 2,180."""
+    return f"{x:,.0f}" if x >= 100 else f"{x:.3g}"
+
+
 def duration(seconds: float) -> str:
     """50 s, 3.5 min, 2.4 h, 3.1 days."""
     if seconds < 120:
@@ -289,8 +294,8 @@ def estimate_text(e: dict) -> str:
         name = " ".join(x for x in (r["algo"].upper(), r["dataset"], r["setting"]) if x)
         evals = f"{r['eval_s']:.1f} ×{r['evaluations']}" if r["evaluations"] else "—"
         cells = [name + (" *" if r["measured_as"] else ""), f"{r['grad_steps_per_s']:.3g}", evals,
-                 f"{r['final_eval_s']:.1f}", f"{r['load_s']:.1f}", f"{r['hours_per_run']:.3g}", str(r["runs"]),
-                 f"{r['run_hours']:.3g}"]  # fmt: skip
+                 f"{r['final_eval_s']:.1f}", f"{r['load_s']:.1f}", number(r["hours_per_run"]), str(r["runs"]),
+                 number(r["run_hours"])]  # fmt: skip
         lines.append(cells + ([f"{r['requeues']:g}"] if slurm else []))
     widths = [max(len(row[i]) for row in lines) for i in range(len(lines[0]))]
     table = ["| " + " | ".join(c.ljust(w) for c, w in zip(row, widths)) + " |" for row in lines]
