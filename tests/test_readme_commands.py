@@ -36,7 +36,7 @@ NOT_RUN = {
     "python -m pytest": "the fast tier: this test is part of it",
     'python -m pytest -m "slow or not slow" -n auto': "the full suite, which .ci/run runs: this test is part of it",
     "mkdocs serve": "serves the site until it is stopped; tests/test_docs.py builds it (mkdocs build --strict)",
-    "bash benchmark.sh --quick --estimate": "measures for minutes; tests/test_estimate.py runs --estimate on a tiny file",
+    "bash benchmark.sh --quick --estimate": "measures for minutes; tests/test_estimate.py runs it on a tiny file",
 }
 PIP_PROJECT = ("pip install -e . -c constraints.txt", "pip install -e .", 'pip install -e ".[dev]" -c constraints.txt')
 
