@@ -191,15 +191,19 @@ def slurm(tmp_path_factory):
 
 
 def squeue(slurm, *args):
-    """(task id, state) of the jobs SLURM holds, array tasks one by one."""
-    out = subprocess.run(
-        ["squeue", "-h", "-r", "-o", "%i %T", *args],
-        capture_output=True,
-        text=True,
-        env={**os.environ, **slurm},
-        check=True,
-    ).stdout
-    return [tuple(line.split()) for line in out.splitlines()]
+    """(task id, state) of the jobs SLURM holds, array tasks one by one. A controller busy requeueing a task
+    can time out one query (squeue exits 1), so a failed query is tried again before the test fails."""
+    for _ in range(10):
+        proc = subprocess.run(
+            ["squeue", "-h", "-r", "-o", "%i %T", *args],
+            capture_output=True,
+            text=True,
+            env={**os.environ, **slurm},
+        )
+        if proc.returncode == 0:
+            return [tuple(line.split()) for line in proc.stdout.splitlines()]
+        time.sleep(1)
+    raise AssertionError(f"squeue failed 10 times, the last: {proc.stderr.strip()}")
 
 
 def slurm_command(slurm, *args):
