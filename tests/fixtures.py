@@ -8,10 +8,17 @@ fixtures in conftest.py are made with them).
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 import os
+import runpy
 import shutil
+import signal
+import subprocess
+import sys
+import traceback
 from pathlib import Path
 
 import h5py
@@ -37,6 +44,52 @@ def shared_dataset(stem: str) -> Path:
     if os.environ.get("CI", "").lower() == "true" and moved:
         pytest.fail(f"{path} is missing, but the shared datasets are there: was it renamed?")
     pytest.skip(f"{path} is absent")
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_script(script: str, *args, in_process: bool = False) -> subprocess.CompletedProcess:
+    """`python algos/<script>.py args` as a user runs it: its exit status and what it printed. With `in_process`,
+    the script's `__main__` block runs in this process instead (runpy), as the interpreter runs it (a SystemExit
+    with a message prints it and exits 1, an uncaught exception prints its traceback), without the seconds a new
+    python spends importing torch; output written below Python (a C library's) is not captured then, so the full
+    suite runs each such case in a new python too (`runner_params`)."""
+    command = [str(ROOT / "algos" / f"{script}.py"), *map(str, args)]
+    if not in_process:
+        return subprocess.run([sys.executable, *command], capture_output=True, text=True, timeout=300)
+    argv, handlers = sys.argv, {s: signal.getsignal(s) for s in (signal.SIGUSR1, signal.SIGTERM)}  # the script's own
+    out, err = io.StringIO(), io.StringIO()
+    sys.argv = command
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                runpy.run_path(command[0], run_name="__main__")
+                code = 0
+            except SystemExit as stopped:
+                if stopped.code is None or isinstance(stopped.code, int):
+                    code = stopped.code or 0
+                else:
+                    print(stopped.code, file=sys.stderr)
+                    code = 1
+            except Exception:
+                traceback.print_exc()
+                code = 1
+    finally:
+        sys.argv = argv
+        for s, handler in handlers.items():
+            signal.signal(s, handler)
+    return subprocess.CompletedProcess(command, code, out.getvalue(), err.getvalue())
+
+
+def runner_params(cases, fast) -> list:
+    """pytest params (*case, runner) for a test that runs a script: each case in `fast` in this process in the fast
+    tier, and every case in a new python, as a user runs it, in the full suite."""
+    import pytest
+
+    return [pytest.param(*case, "in_process") for case in cases if case in fast] + [
+        pytest.param(*case, "new_python", marks=pytest.mark.slow) for case in cases
+    ]
 
 
 # env_args of SHARED_DATASETS/lift_mg_like.hdf5 (robosuite 1.5.2, Panda, OSC_POSE composite

@@ -14,14 +14,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
-from fixtures import LIFT_ENV_ARGS_JSON, make_minari_hopper, write_d4rl
+from fixtures import LIFT_ENV_ARGS_JSON, make_minari_hopper, run_script, runner_params, write_d4rl
 
 import common
 from common import DatasetError
@@ -266,7 +264,7 @@ TINY = {
     "cql": ["--batch-size", "16", "--actor-hidden-dims", "16", "--critic-hidden-dims", "16"],
     "dt": ["--batch-size", "4", "--embed-dim", "16", "--num-layers", "1", "--context-len", "2"],
 }
-# (script, layout, array or env_args variant, rule, eval workers, refused?); the fast tier runs FAST_RUNS
+# (script, layout, array or env_args variant, rule, eval workers, refused?)
 RUNS = [
     ("bc", "d4rl", "actions", "widen", 0, True),  # the env's action space
     ("cql", "d4rl", "rewards", "nan", 0, True),
@@ -279,15 +277,12 @@ RUNS = [
     ("dt", "robomimic", "obs/object", "nan", 0, True),
     ("bc", "robomimic", "dones", "integer", 0, False),
 ]
-FAST_RUNS = {0, 4}
+FAST_RUNS = {RUNS[0], RUNS[4]}  # in process; the full suite runs every one in a new python
 
 
-@pytest.mark.parametrize(
-    "script, layout, target, rule, workers, refused",
-    [pytest.param(*run, marks=() if i in FAST_RUNS else pytest.mark.slow) for i, run in enumerate(RUNS)],
-)
+@pytest.mark.parametrize("script, layout, target, rule, workers, refused, runner", runner_params(RUNS, FAST_RUNS))
 def test_a_script_refuses_a_bad_file_in_one_line_or_trains(
-    script, layout, target, rule, workers, refused, d4rl_file, robomimic_file, tmp_path
+    script, layout, target, rule, workers, refused, runner, d4rl_file, robomimic_file, tmp_path
 ):
     if layout == "d4rl":
         path = d4rl_variant(d4rl_file, target, rule, tmp_path)
@@ -297,14 +292,8 @@ def test_a_script_refuses_a_bad_file_in_one_line_or_trains(
         path = robomimic_variant(robomimic_file, target, rule, True, tmp_path)
     run = tmp_path / "run"
     budget = ["--epochs", "1", "--steps-per-epoch", "2", "--eval-episodes", "1", "--final-eval-episodes", "1"]
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "algos" / f"{script}.py"), "--dataset", str(path), "--device", "cpu"]
-        + ["--eval-envs", "1", "--eval-workers", str(workers), "--run-dir", str(run), *budget, *TINY[script]],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env={**os.environ, "CUDA_VISIBLE_DEVICES": ""},
-    )
+    flags = ["--device", "cpu", "--eval-envs", 1, "--eval-workers", workers, "--run-dir", run, *budget, *TINY[script]]
+    result = run_script(script, "--dataset", path, *flags, in_process=runner == "in_process")
     assert "Traceback" not in result.stderr, result.stderr[-3000:]
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
     if refused:

@@ -2,19 +2,14 @@
 no such file) or late (after it opened): exit 1, one line starting `error:`, and no run folder or
 checkpoint left behind. Refused before anything is read, the line is all that is printed."""
 
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
-from fixtures import d4rl_arrays, make_lift_file, rewrite_object, write_d4rl
+from fixtures import d4rl_arrays, make_lift_file, rewrite_object, run_script, runner_params, write_d4rl
 
 # one pytest-xdist worker runs this file (pyproject's --dist loadgroup), so that its module fixture
 # (the bad files, a Lift file stepped in robosuite among them) is made once, not once per worker
 pytestmark = pytest.mark.xdist_group("test_bad_input")
 
-ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = ["bc", "fbc", "cql", "dt", "fdt"]
 
 
@@ -47,7 +42,8 @@ CASES = (
     + [("dt", "dense_on_sparse"), ("dt", "context_len"), ("fdt", "context_len")]
     + [(s, c) for s in ("fbc", "fdt") for c in ("no_success", "top_percent", "top_percent_robomimic")]
 )
-# the fast tier runs each refusal through one script (every script carries one); the full suite runs them all.
+# the fast tier runs each refusal through one script (every script carries one), in process; the full suite runs
+# them all, in a new python.
 # A flag out of its range (top_percent, context_len) is test_flags.py's in the fast tier
 FAST = {
     ("cql", "unknown"),
@@ -60,32 +56,12 @@ FAST = {
 }
 
 
-@pytest.mark.parametrize(
-    "script, case", [pytest.param(*case, marks=() if case in FAST else pytest.mark.slow) for case in CASES]
-)
-def test_bad_input_is_one_line_and_leaves_nothing(script, case, bad_files, tmp_path):
+@pytest.mark.parametrize("script, case, runner", runner_params(CASES, FAST))
+def test_bad_input_is_one_line_and_leaves_nothing(script, case, runner, bad_files, tmp_path):
     path, extra, expected = bad_files[case]
     run = tmp_path / "run"
-    result = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "algos" / f"{script}.py"),
-            "--dataset",
-            str(path),
-            "--device",
-            "cpu",
-            "--eval-envs",
-            "1",
-            "--eval-workers",
-            "0",
-            "--run-dir",
-            str(run),
-            *extra,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    flags = ["--device", "cpu", "--eval-envs", 1, "--eval-workers", 0, "--run-dir", run, *extra]
+    result = run_script(script, "--dataset", path, *flags, in_process=runner == "in_process")
     assert result.returncode == 1, result.stderr[-2000:]
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and expected in errors[0], result.stderr[-2000:]

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_policy import assert_one_error_line, run_script
+from fixtures import run_script
+from test_policy import assert_one_error_line
 from test_runs import assert_same_end, wait_for
 
 pytestmark = [

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from fixtures import read_evals
-from test_policy import MODULES, SCRIPTS, assert_one_error_line, run_script, tiny_args
+from fixtures import read_evals, run_script, runner_params
+from test_policy import MODULES, SCRIPTS, assert_one_error_line, tiny_args
 from test_runs import one_torch_thread, tensors  # noqa: F401 (an autouse fixture: one torch thread)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -173,29 +173,26 @@ def as_if_begun_on_cuda(path):
     torch.save(checkpoint, path)
 
 
+CUDA_RESUMES = [
+    ("bc", (), "is a run begun on cuda and torch sees no GPU here"),
+    ("dt", ("--device", "cpu"), "is a run begun on cuda; --device cpu cannot continue it exactly"),
+    ("cql", (), "is a run begun on cuda and torch sees no GPU here"),
+    ("fbc", ("--device", "cpu"), "--device cpu cannot continue"),
+    ("fdt", (), "torch sees no GPU here"),
+]
+
+
 @no_gpu
-@pytest.mark.parametrize(
-    "script, flags, expected",
-    [
-        ("bc", [], "is a run begun on cuda and torch sees no GPU here"),
-        pytest.param(
-            "dt",
-            ["--device", "cpu"],
-            "is a run begun on cuda; --device cpu cannot continue it exactly",
-            marks=pytest.mark.slow,
-        ),  # fmt: skip
-        pytest.param("cql", [], "is a run begun on cuda and torch sees no GPU here", marks=pytest.mark.slow),
-        pytest.param("fbc", ["--device", "cpu"], "--device cpu cannot continue", marks=pytest.mark.slow),
-        pytest.param("fdt", [], "torch sees no GPU here", marks=pytest.mark.slow),
-    ],
-)
-def test_resuming_a_cuda_run_here_is_one_line_and_leaves_the_checkpoint(script, flags, expected, d4rl_file, tmp_path):
+@pytest.mark.parametrize("script, flags, expected, runner", runner_params(CUDA_RESUMES, CUDA_RESUMES[:1]))
+def test_resuming_a_cuda_run_here_is_one_line_and_leaves_the_checkpoint(
+    script, flags, expected, runner, d4rl_file, tmp_path
+):
     run = tmp_path / "run"
     interrupted_run(script, d4rl_file, run)
     as_if_begun_on_cuda(run / "checkpoint.pt")
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
-    result = run_script(script, "--dataset", d4rl_file, "--run-dir", run, "--resume", *flags,
-                        "--epochs", 2, "--eval-envs", 1, "--eval-workers", 0)  # fmt: skip
+    result = run_script(script, "--dataset", d4rl_file, "--run-dir", run, "--resume", *flags, "--epochs", 2,
+                        "--eval-envs", 1, "--eval-workers", 0, in_process=runner == "in_process")  # fmt: skip
     assert_one_error_line(result, expected)
     assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == before
 

@@ -11,7 +11,6 @@ import errno
 import fcntl
 import os
 import re
-import runpy
 import shutil
 import signal
 import socket
@@ -22,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from fixtures import d4rl_arrays, numbers, read_evals, write_d4rl
+from fixtures import d4rl_arrays, numbers, read_evals, run_script, write_d4rl
 from test_runs import ENV, assert_same_end, command, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,20 +67,12 @@ def fill(disk: Path) -> Path:
     return filler
 
 
-def run_main(algo, *argv):
-    """Run algos/<algo>.py's `__main__` in this process, as `python algos/<algo>.py argv`: its exit status."""
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGUSR1, signal.SIGTERM)}  # the script sets its own
-    before = sys.argv
-    sys.argv = [f"{algo}.py", *map(str, argv)]
-    try:
-        runpy.run_path(str(ROOT / "algos" / f"{algo}.py"), run_name="__main__")
-        return 0
-    except SystemExit as stopped:
-        return stopped.code if isinstance(stopped.code, int) else 1
-    finally:
-        sys.argv = before
-        for s, handler in handlers.items():
-            signal.signal(s, handler)
+def run_main(algo, *argv, code=0) -> str:
+    """algos/<algo>.py run as `python algos/<algo>.py argv`, in this process (a fault injected here reaches it); it
+    must exit with `code`. What it printed to stderr."""
+    result = run_script(algo, *argv, in_process=True)
+    assert result.returncode == code, result.stderr[-2000:]
+    return result.stderr
 
 
 def tiny(algo, dataset, run_dir, *extra):
@@ -115,7 +106,7 @@ def reference(d4rl_file, tmp_path_factory):
     def run_dir(algo):
         if algo not in runs:
             runs[algo] = tmp_path_factory.mktemp(f"reference_{algo}") / "run"
-            assert run_main(algo, *tiny(algo, d4rl_file, runs[algo])) == 0
+            run_main(algo, *tiny(algo, d4rl_file, runs[algo]))
         return runs[algo]
 
     return run_dir
@@ -144,7 +135,7 @@ FAST_WRITES = ("first checkpoint", "later checkpoint", "summary")  # for bc; the
     ],
 )
 def test_a_full_disk_at_each_write_is_one_line_keeps_what_was_written_and_resume_ends_as_uninterrupted(
-    algo, write, d4rl_file, small_disk, reference, capsys, monkeypatch
+    algo, write, d4rl_file, small_disk, reference, monkeypatch
 ):
     name, nth, checkpointed = WRITES[write]
     run, seen, before = small_disk / "run", [], {}
@@ -159,9 +150,9 @@ def test_a_full_disk_at_each_write_is_one_line_keeps_what_was_written_and_resume
         return write_bytes(path, data)
 
     monkeypatch.setattr(Path, "write_bytes", disk_full_at_the_write)
-    assert run_main(algo, *tiny(algo, d4rl_file, run)) == DISK_FULL_EXIT
+    stderr = run_main(algo, *tiny(algo, d4rl_file, run), code=DISK_FULL_EXIT)
     monkeypatch.undo()
-    errors = error_lines(capsys.readouterr().err)
+    errors = error_lines(stderr)
     assert len(errors) == 1, errors
     line = re.escape(f"error: no space left on device writing {run / name} (") + rf"{SIZE} needed, {SIZE} free there"
     needed, free = (
@@ -176,20 +167,20 @@ def test_a_full_disk_at_each_write_is_one_line_keeps_what_was_written_and_resume
         assert not run.exists()
 
     (small_disk / "filler").unlink()
-    assert run_main(algo, *tiny(algo, d4rl_file, run, "--resume")) == 0
+    run_main(algo, *tiny(algo, d4rl_file, run, "--resume"))
     assert_same_end(run, reference(algo))
     assert numbers(read_evals(run)) == numbers(read_evals(reference(algo)))
 
 
-def test_a_full_disk_before_anything_of_an_existing_folder_keeps_that_folder_as_it_was(d4rl_file, small_disk, capsys):
+def test_a_full_disk_before_anything_of_an_existing_folder_keeps_that_folder_as_it_was(d4rl_file, small_disk):
     """benchmark.sh makes the folder (its log.txt) before the run: a run that fails before its first checkpoint
     takes away what it wrote, and leaves the rest."""
     run = small_disk / "run"
     run.mkdir()
     (run / "log.txt").write_text("=== a session\n")
     filler = fill(small_disk)
-    assert run_main("bc", *tiny("bc", d4rl_file, run)) == DISK_FULL_EXIT
-    assert error_lines(capsys.readouterr().err)[0].startswith(f"error: no space left on device writing {run}/")
+    stderr = run_main("bc", *tiny("bc", d4rl_file, run), code=DISK_FULL_EXIT)
+    assert error_lines(stderr)[0].startswith(f"error: no space left on device writing {run}/")
     assert files(run) == {"log.txt": b"=== a session\n"}
     filler.unlink()
 
@@ -208,25 +199,25 @@ def stat_all(folder: Path) -> dict:
     return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(folder.iterdir())}
 
 
-def test_a_folder_another_process_holds_is_one_line_naming_it_and_nothing_is_written(d4rl_file, tmp_path, capsys):
+def test_a_folder_another_process_holds_is_one_line_naming_it_and_nothing_is_written(d4rl_file, tmp_path):
     """The lock is held here (another open file, as another process's would be); a run on the folder, resumed or
     not, exits 73 with one line naming the holder's host and pid, and the folder is as it was. Released, the
     resume goes on."""
     run = tmp_path / "run"
-    assert run_main("bc", *tiny("bc", d4rl_file, run, "--epochs", "1")) == 0
+    run_main("bc", *tiny("bc", d4rl_file, run, "--epochs", "1"))
     (run / "summary.json").unlink()  # as if stopped after epoch 1 of 3
     (run / "policy_final.pt").unlink()
     lock = hold_lock(run, 4242, "node-17")
     was = stat_all(run)
     for extra in (["--resume"], []):
-        assert run_main("bc", *tiny("bc", d4rl_file, run, *extra)) == LOCKED_EXIT
-        assert error_lines(capsys.readouterr().err) == [
+        stderr = run_main("bc", *tiny("bc", d4rl_file, run, *extra), code=LOCKED_EXIT)
+        assert error_lines(stderr) == [
             f"error: {run} is in use by pid 4242 on node-17, which holds its lock: a second process would write "
             "over its files; wait for that one to end, or stop it"
         ]
         assert stat_all(run) == was
     lock.close()
-    assert run_main("bc", *tiny("bc", d4rl_file, run, "--resume")) == 0
+    run_main("bc", *tiny("bc", d4rl_file, run, "--resume"))
     assert (run / "summary.json").exists()
     assert (run / "lock").read_text() == f"{socket.gethostname()} {os.getpid()}\n"
 
@@ -298,7 +289,7 @@ def test_memory_running_out_for_a_batch_too_large_is_one_line_naming_the_flag_an
     """Resumed after epoch 1 with a batch whose indices alone take gigabytes: one line naming --batch-size (and
     DT's --context-len) with the values asked for; the checkpoint is the one of epoch 1, byte for byte."""
     run = tmp_path / "run"
-    assert run_main(algo, *tiny(algo, d4rl_file, run, "--epochs", "1")) == 0
+    run_main(algo, *tiny(algo, d4rl_file, run, "--epochs", "1"))
     (run / "summary.json").unlink()
     checkpoint = (run / "checkpoint.pt").read_bytes()
     batch = 200_000_000  # x 3 steps x 8 bytes of indices: 4.8 GB, where 512 MB are left
@@ -423,7 +414,7 @@ def test_benchmark_starts_no_further_runs_after_one_finds_the_disk_full(d4rl_fil
 
 @pytest.mark.slow  # episodes rendered offscreen, on the CPU here
 def test_a_full_disk_at_a_video_is_one_line_naming_it_and_resume_ends_as_uninterrupted(
-    d4rl_file, small_disk, reference, capsys, monkeypatch
+    d4rl_file, small_disk, reference, monkeypatch
 ):
     """ffmpeg on a full disk only prints and leaves a truncated file: the video is encoded first and its bytes
     written, which fails for real at epoch 2's video."""
@@ -438,15 +429,15 @@ def test_a_full_disk_at_a_video_is_one_line_naming_it_and_resume_ends_as_uninter
         return write_bytes(path, data)
 
     monkeypatch.setattr(Path, "write_bytes", disk_full_at_the_second_video)
-    assert run_main("bc", *tiny("bc", d4rl_file, run, "--capture-video")) == DISK_FULL_EXIT
+    stderr = run_main("bc", *tiny("bc", d4rl_file, run, "--capture-video"), code=DISK_FULL_EXIT)
     monkeypatch.undo()
-    errors = error_lines(capsys.readouterr().err)
+    errors = error_lines(stderr)
     video = run / "videos" / "6.mp4"  # epoch 2 of 3 steps each
     assert len(errors) == 1 and errors[0].startswith(f"error: no space left on device writing {video} ("), errors
     assert errors[0].endswith(f"; the last good checkpoint is {run / 'checkpoint.pt'}")
     assert torch.load(run / "checkpoint.pt", weights_only=True)["epoch"] == 1
     assert not video.exists() and not list(run.rglob("*.tmp*"))
     (small_disk / "filler").unlink()
-    assert run_main("bc", *tiny("bc", d4rl_file, run, "--capture-video", "--resume")) == 0
+    run_main("bc", *tiny("bc", d4rl_file, run, "--capture-video", "--resume"))
     assert numbers(read_evals(run)) == numbers(read_evals(reference("bc")))
     assert sorted(p.name for p in (run / "videos").iterdir()) == ["3.mp4", "6.mp4", "9.mp4"]

@@ -13,7 +13,8 @@ import dt
 import fbc
 import fdt
 import pytest
-from test_policy import assert_one_error_line, run_script, tiny_args
+from fixtures import run_script, runner_params
+from test_policy import assert_one_error_line, tiny_args
 
 MODULES = {"bc": bc, "fbc": fbc, "cql": cql, "dt": dt, "fdt": fdt}
 NUMBERS = (int, float)
@@ -102,22 +103,22 @@ def test_every_numeric_flag_has_a_rule(script):
     assert set(numeric_fields(module)) <= ruled, set(numeric_fields(module)) - ruled
 
 
-@pytest.mark.parametrize(
-    "script, flags, expected",
-    [
-        pytest.param("bc", ["--epochs", "0"], "--epochs must be at least 1, got 0", marks=pytest.mark.slow),
-        pytest.param("bc", ["--hidden-dim", "0"], "--hidden-dim must be at least 1, got 0", marks=pytest.mark.slow),
-        ("dt", ["--embed-dim", "130", "--num-heads", "4"], "--embed-dim must be a multiple of --num-heads, got 130"),
-        pytest.param("cql", ["--discount", "1.5"], "--discount must be in [0, 1], got 1.5", marks=pytest.mark.slow),
-        pytest.param(
-            "fbc", ["--top-percent", "0"], "--top-percent must be in (0, 100], got 0.0", marks=pytest.mark.slow
-        ),
-        pytest.param("fdt", ["--dropout", "1"], "--dropout must be in [0, 1), got 1.0", marks=pytest.mark.slow),
-    ],
-)
-def test_a_bad_flag_is_one_line_before_the_data_is_opened(script, flags, expected, tmp_path):
+BAD_FLAGS = [
+    ("bc", ("--epochs", "0"), "--epochs must be at least 1, got 0"),
+    ("bc", ("--hidden-dim", "0"), "--hidden-dim must be at least 1, got 0"),
+    ("dt", ("--embed-dim", "130", "--num-heads", "4"), "--embed-dim must be a multiple of --num-heads, got 130"),
+    ("cql", ("--discount", "1.5"), "--discount must be in [0, 1], got 1.5"),
+    ("fbc", ("--top-percent", "0"), "--top-percent must be in (0, 100], got 0.0"),
+    ("fdt", ("--dropout", "1"), "--dropout must be in [0, 1), got 1.0"),
+]
+
+
+@pytest.mark.parametrize("script, flags, expected, runner", runner_params(BAD_FLAGS, BAD_FLAGS[2:3]))
+def test_a_bad_flag_is_one_line_before_the_data_is_opened(script, flags, expected, runner, tmp_path):
     missing = tmp_path / "no_such_file.hdf5"  # the data is never opened: its absence is not what is reported
-    result = run_script(script, "--dataset", missing, "--run-dir", tmp_path / "run", *flags)
+    result = run_script(
+        script, "--dataset", missing, "--run-dir", tmp_path / "run", *flags, in_process=runner == "in_process"
+    )
     assert_one_error_line(result, expected)
     assert not (tmp_path / "run").exists()
 

@@ -17,6 +17,7 @@ import fdt
 import numpy as np
 import pytest
 import torch
+from fixtures import run_script, runner_params
 
 # one pytest-xdist worker runs this file (pyproject's --dist loadgroup), so that its module fixture
 # (the tiny trained runs) is made once, not once per worker
@@ -147,15 +148,6 @@ class RunsCode:
         return (os.system, (f"touch {self.marker}",))
 
 
-def run_script(script, *args):
-    return subprocess.run(
-        [sys.executable, str(ROOT / "algos" / f"{script}.py"), *map(str, args)],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-
-
 def assert_one_error_line(result, expected):
     assert result.returncode == 1, result.stderr[-2000:]
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
@@ -163,19 +155,15 @@ def assert_one_error_line(result, expected):
     assert "Traceback" not in result.stderr
 
 
-# the fast tier refuses each kind through one script; the full suite through all five
+# the fast tier refuses each kind through one script, in process; the full suite through all five, in a new python
 REFUSED_FAST = {("pickled_code", "bc"), ("older_version", "dt")}
 
 
-@pytest.mark.parametrize(
-    "kind, script",
-    [
-        pytest.param(k, s, marks=() if (k, s) in REFUSED_FAST else pytest.mark.slow)
-        for k in ("pickled_code", "older_version")
-        for s in SCRIPTS
-    ],
-)
-def test_resume_refuses_a_checkpoint_with_pickled_objects(script, kind, trained, d4rl_file, tmp_path):
+REFUSED = [(kind, script) for kind in ("pickled_code", "older_version") for script in SCRIPTS]
+
+
+@pytest.mark.parametrize("kind, script, runner", runner_params(REFUSED, REFUSED_FAST))
+def test_resume_refuses_a_checkpoint_with_pickled_objects(script, kind, runner, trained, d4rl_file, tmp_path):
     run, marker = tmp_path / "run", tmp_path / "marker"
     run.mkdir()
     if kind == "pickled_code":
@@ -187,8 +175,8 @@ def test_resume_refuses_a_checkpoint_with_pickled_objects(script, kind, trained,
         torch.save(checkpoint, run / "checkpoint.pt")
         expected = "resumed with that version"
     before = (run / "checkpoint.pt").read_bytes()
-    result = run_script(script, "--dataset", d4rl_file, "--run-dir", run, "--resume", "--device", "cpu",
-                        "--epochs", 3, "--eval-envs", 1, "--eval-workers", 0)  # fmt: skip
+    result = run_script(script, "--dataset", d4rl_file, "--run-dir", run, "--resume", "--device", "cpu", "--epochs", 3,
+                        "--eval-envs", 1, "--eval-workers", 0, in_process=runner == "in_process")  # fmt: skip
     assert_one_error_line(result, expected)
     assert not marker.exists()  # nothing in the file ran
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt"] and (run / "checkpoint.pt").read_bytes() == before
@@ -295,7 +283,8 @@ BAD_CASES = (
     + [(s, c) for s in ("bc", "dt") for c in ("missing_file", "missing_folder", "old_run", "sizes", "resume")]
     + [("cql", "not_a_policy"), ("fdt", "not_a_policy")]
 )
-# the fast tier runs each refusal through one script (every script carries one); the full suite runs them all
+# the fast tier runs each refusal through one script (every script carries one) in process; the full suite runs
+# them all, in a new python
 FAST_BAD_CASES = {
     ("bc", "pickled_code"),
     ("fdt", "truncated"),
@@ -308,11 +297,8 @@ FAST_BAD_CASES = {
 }
 
 
-@pytest.mark.parametrize(
-    "script, case",
-    [pytest.param(*case, marks=() if case in FAST_BAD_CASES else pytest.mark.slow) for case in BAD_CASES],
-)
-def test_evaluate_bad_input_is_one_line_and_writes_nothing(script, case, trained, robomimic_file, tmp_path):
+@pytest.mark.parametrize("script, case, runner", runner_params(BAD_CASES, FAST_BAD_CASES))
+def test_evaluate_bad_input_is_one_line_and_writes_nothing(script, case, runner, trained, robomimic_file, tmp_path):
     folder, marker = tmp_path / "run", tmp_path / "marker"
     folder.mkdir()
     policy = folder / "policy_final.pt"
@@ -349,7 +335,9 @@ def test_evaluate_bad_input_is_one_line_and_writes_nothing(script, case, trained
         policy.write_bytes((trained(script) / "checkpoint.pt").read_bytes())
         expected = "is not a policy file of"
     before = folder_state(folder)
-    result = run_script(script, "--evaluate", policy, "--device", "cpu", "--eval-workers", 0, *extra)
+    result = run_script(
+        script, "--evaluate", policy, "--device", "cpu", "--eval-workers", 0, *extra, in_process=runner == "in_process"
+    )
     assert_one_error_line(result, expected)
     assert not marker.exists() and folder_state(folder) == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
