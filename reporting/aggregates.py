@@ -118,9 +118,10 @@ def aggregate(x):
     )
 
 
-def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[list[str], list[Path]]:
+def aggregate_section(runs, algos, out: Path, reps: int, seed: int, plots: bool = True) -> tuple[list[str], list[Path]]:
     """The report's "Aggregate statistics" markdown and the PNGs it shows: per benchmark, the runs counted, then
-    per metric (final, best, re-evaluated best) the aggregates, P(X > Y) and their plots, then IQM curves."""
+    per metric (final, best, re-evaluated best) the aggregates, P(X > Y) and their plots, then IQM curves (the
+    plots and the curves where `plots`)."""
     page = Page(out, reps, seed)
     rows_of, _, _ = assign_rows(runs)
     for bench, (title, unit, scale) in BENCHMARKS.items():
@@ -144,9 +145,11 @@ def aggregate_section(runs, algos, out: Path, reps: int, seed: int) -> tuple[lis
             poi, poi_cis = improvement_table(page, runs, scored, metric, heading, bench_info, cost_only)
             if metric == "reevaluated":
                 page.md += [selection_bias(reevaluated, algos, title, unit, scale), ""]
-            metric_plots(page, matrices, points, cis, poi, poi_cis, metric, heading, bench_info)
-        iqm_curve_plots(page, {a: per_algo[a] for a, sc in per_algo.items() if len(sc.runs) >= 2}, bench, title,
-                        unit, scale)  # fmt: skip
+            if plots:
+                metric_plots(page, matrices, points, cis, poi, poi_cis, metric, heading, bench_info)
+        if plots:
+            iqm_curve_plots(page, {a: per_algo[a] for a, sc in per_algo.items() if len(sc.runs) >= 2}, bench, title,
+                            unit, scale)  # fmt: skip
     return page.md, page.pngs
 
 

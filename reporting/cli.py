@@ -29,7 +29,9 @@ class Args:
     algos: Optional[tuple[str, ...]] = None
     """table columns (default: every algorithm with a run, in the paper's order)"""
     curves: bool = True
-    """draw the learning-curve PNGs"""
+    """draw the learning curves' and the ablations' PNGs"""
+    plots: bool = True
+    """draw every PNG; --no-plots writes report.md and the CSVs alone, in a fraction of the time"""
     bootstrap_reps: int = 10_000
     """stratified-bootstrap repetitions of the aggregate statistics (rliable); docs/report.md on the count"""
     bootstrap_seed: int = 0
@@ -79,13 +81,15 @@ def main(args: Args) -> str:
             "Runs of benchmark.sh's ablation profiles (by their config.json), beside the "
             "paper-setting runs of the same methods.",
             "",
-        ] + ablation_section(runs, ablation_runs, algos, out, args.bootstrap_reps, args.bootstrap_seed, args.curves)
+        ] + ablation_section(
+            runs, ablation_runs, algos, out, args.bootstrap_reps, args.bootstrap_seed, args.curves and args.plots
+        )
     costs = cost_rows(runs, algos)
     if costs:
         md += ["## Cost", "", cost_markdown(costs), ""]
     md += equal_time_markdown(runs, algos)
     write_csv(out / "cost.csv", COST_FIELDS, costs)
-    if args.curves and runs:
+    if args.curves and args.plots and runs:
         pngs = plot_curves(runs, algos, out / "curves", args.expected_seeds)
         if pngs:
             md += ["## Learning curves", "", "Mean over the finished seeds, band: 95% CI (1.96 × sample std / √n).", ""]
@@ -163,7 +167,7 @@ def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
 
 def aggregates_markdown(runs, algos, out: Path, args: Args) -> list[str]:
     """The "Aggregate statistics" section under its heading and the paragraph on how it is computed."""
-    aggregate_md, _ = aggregate_section(runs, algos, out, args.bootstrap_reps, args.bootstrap_seed)
+    aggregate_md, _ = aggregate_section(runs, algos, out, args.bootstrap_reps, args.bootstrap_seed, args.plots)
     if not aggregate_md:
         return []
     return [
@@ -173,8 +177,8 @@ def aggregates_markdown(runs, algos, out: Path, args: Args) -> list[str]:
         "(dataset, seed) runs; 95% stratified-bootstrap CIs (seeds resampled within each dataset, "
         f"{args.bootstrap_reps} repetitions, seed {args.bootstrap_seed}). IQM: mean of the middle 50% of runs; "
         "optimality gap: mean shortfall below 1 (lower is better); P(X > Y): the probability that a run of X "
-        "scores above a run of Y on the same dataset, averaged over the datasets both ran. "
-        "Each plot follows the numbers it shows; the files are in `aggregates/`.",
+        "scores above a run of Y on the same dataset, averaged over the datasets both ran."
+        + (" Each plot follows the numbers it shows; the files are in `aggregates/`." if args.plots else ""),
         "",
     ] + aggregate_md
 

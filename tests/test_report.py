@@ -273,10 +273,32 @@ def test_report_runs_with_no_runs_and_with_forced_empty_columns(tmp_path):
             expected_seeds=2,
             bootstrap_reps=200,
             algos=("bc", "cql", "dt", "fbc", "fdt"),
+            plots=False,
         )
     )
     assert md_row(text, T1_FINAL, "Hopper - Medium") == ["—", "—", "—", "**15.00 ± 5.00**", "—"]
     assert "Table 2" not in text  # no robomimic runs: no robomimic table
+
+
+def test_no_plots_writes_the_same_tables_and_text_without_a_figure(sweep, tmp_path):
+    root, out, text, _ = sweep
+    bare_out = tmp_path / "bare"
+    args = report.Args(runs=str(root), out=str(bare_out), expected_seeds=5, bootstrap_reps=200, plots=False)
+    bare = report.main(args)
+    assert not list(bare_out.rglob("*.png")) and sorted(p.name for p in bare_out.iterdir()) == [
+        "cost.csv",
+        "report.md",
+        "tables.csv",
+    ]
+    assert (bare_out / "tables.csv").read_bytes() == (out / "tables.csv").read_bytes()
+    # the report with its plots, less the figures, their captions, the learning curves' section and the sentence
+    # on the plots' files, is the report without them
+    curves = text.split("## Learning curves")[1].split("\n## ")[0]
+    figureless = text.replace("## Learning curves" + curves, "").replace(
+        " Each plot follows the numbers it shows; the files are in `aggregates/`.", ""
+    )
+    kept = [line for line in figureless.splitlines() if line and not line.startswith(("![", "*Figure: "))]
+    assert kept == [line for line in bare.splitlines() if line]
 
 
 def test_cli_writes_the_results_folder(sweep, tmp_path):

@@ -88,9 +88,9 @@ def make_sweep_runs(root, commands):
 
 
 def report_of(root, tmp_path, seeds=2):
-    return report.main(
-        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False, expected_seeds=seeds)
-    )
+    """The report of `root`, without its PNGs (what is marked is in the text)."""
+    args = dict(bootstrap_reps=100, plots=False, expected_seeds=seeds)
+    return report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), **args))
 
 
 def table(md, heading):

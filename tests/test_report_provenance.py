@@ -34,9 +34,9 @@ def budgeted_run(root, algo, dataset, seed, final, dataset_arg, **config):
 
 
 def report_of(root, tmp_path, **args):
-    return report.main(
-        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=REPS, **{"curves": False, **args})
-    )
+    """The report of `root`: without its PNGs, unless the test asks for them (plots=True)."""
+    args = {"curves": False, "plots": False, **args}
+    return report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=REPS, **args))
 
 
 def provenance(md):
@@ -160,7 +160,7 @@ def test_each_aggregate_plot_has_a_caption_naming_its_benchmark_and_metric(sweep
     stale = tmp_path / "out" / "aggregates" / "robomimic_final_intervals.png"  # from an earlier report
     stale.parent.mkdir(parents=True)
     stale.write_bytes(b"not this report's")
-    md = report_of(sweep, tmp_path, expected_seeds=2)
+    md = report_of(sweep, tmp_path, expected_seeds=2, plots=True)
     aggregates = md.split("## Aggregate statistics")[1].split("\n## ")[0]
     images = [line for line in aggregates.splitlines() if line.startswith("![")]
     written = sorted(p.name for p in (tmp_path / "out" / "aggregates").glob("*.png") if p != stale)
@@ -189,7 +189,7 @@ def test_the_figures_name_their_metric_inside_them(sweep, tmp_path, monkeypatch)
         return savefig(fig, path, *args, **kwargs)
 
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", record)
-    report_of(sweep, tmp_path, expected_seeds=2)
+    report_of(sweep, tmp_path, expected_seeds=2, plots=True)
     for metric, heading in (("final", "final evaluation"), ("best", "best during training")):
         for plot in ("intervals", "improvement", "profiles"):
             assert f"sparsified D4RL, {heading}" in titles[f"d4rl_{metric}_{plot}.png"]
@@ -197,7 +197,7 @@ def test_the_figures_name_their_metric_inside_them(sweep, tmp_path, monkeypatch)
 
 @pytest.mark.slow  # every PNG of a report; the rule itself: test_a_png_over_the_limit_...
 def test_every_png_of_a_report_is_under_the_docs_limit(sweep, tmp_path):
-    report_of(sweep, tmp_path, curves=True, expected_seeds=2)
+    report_of(sweep, tmp_path, curves=True, plots=True, expected_seeds=2)
     pngs = sorted((tmp_path / "out").rglob("*.png"))
     assert {p.parent.name for p in pngs} == {"curves", "aggregates"}
     assert all(1000 < p.stat().st_size < 300_000 for p in pngs), {p.name: p.stat().st_size for p in pngs}
@@ -218,7 +218,7 @@ def test_a_png_over_the_limit_is_written_again_at_a_lower_resolution(tmp_path, m
 def test_every_png_a_report_writes_keeps_the_limit(sweep, tmp_path, monkeypatch):
     """With a limit below what the plots take at their resolution, each is written smaller."""
     monkeypatch.setattr(figures, "MAX_PNG_BYTES", 25_000)
-    report_of(sweep, tmp_path, curves=True, expected_seeds=2)
+    report_of(sweep, tmp_path, curves=True, plots=True, expected_seeds=2)
     sizes = {p.name: p.stat().st_size for p in (tmp_path / "out").rglob("*.png")}
     assert max(sizes.values()) <= 25_000, sizes
     assert min(sizes.values()) > 1000

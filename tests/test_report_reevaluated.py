@@ -77,7 +77,7 @@ def reevaluated(tmp_path_factory):
     root = make_sweep(tmp_path_factory.mktemp("runs"))
     (root / "dt__walker2d-medium__s0" / "evaluate_policy_best_7.json").write_text('{"episodes": 1')  # truncated
     out = tmp_path_factory.mktemp("results")
-    md = report.main(report.Args(runs=str(root), out=str(out), expected_seeds=3, bootstrap_reps=200, curves=False))
+    md = report.main(report.Args(runs=str(root), out=str(out), expected_seeds=3, bootstrap_reps=200, plots=False))
     return md, out
 
 
@@ -126,7 +126,7 @@ def test_without_re_evaluations_the_report_is_unchanged(tmp_path):
     texts = []
     for root in (plain, with_final):
         out = tmp_path / f"out_{root.name}"
-        md = report.main(report.Args(runs=str(root), out=str(out), bootstrap_reps=100, curves=False))
+        md = report.main(report.Args(runs=str(root), out=str(out), bootstrap_reps=100, plots=False))
         texts.append(md.replace(str(root), "<runs>"))
         assert "metric" in (out / "tables.csv").read_text() and "reevaluated" not in (out / "tables.csv").read_text()
     assert texts[0] == texts[1]

@@ -26,9 +26,9 @@ def setting_run(root, algo, dataset, seed, final, dataset_arg=None, **setting):
 
 
 def report_of(root, tmp_path, **args):
-    return report.main(
-        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, **{"curves": False, **args})
-    )
+    """The report of `root`: without its PNGs, unless the test asks for them (plots=True)."""
+    args = {"curves": False, "plots": False, **args}
+    return report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, **args))
 
 
 def test_equal_training_time_counts_every_evaluation_of_the_fastest_method(tmp_path):
@@ -151,7 +151,7 @@ def test_learning_curves_of_a_minari_set_are_labelled_with_its_score(tmp_path, s
         for algo in ("fbc", "dt"):
             run = make_run(root, algo, "mujoco_hopper_medium-v0", seed, 50.0, dataset_arg="mujoco/hopper/medium-v0")
             edit(run, "summary.json", score="Minari normalized score x100")
-    report_of(root, tmp_path, curves=True)
+    report_of(root, tmp_path, curves=True, plots=True)
     labels = {path.rsplit("/", 1)[1]: ylabel for path, _, ylabel, _ in saved_figures}
     assert labels["mujoco_hopper_medium-v0.png"] == "Minari normalized score x100"
     assert labels["mujoco_hopper_medium-v0_wallclock.png"] == "Minari normalized score x100"
@@ -193,7 +193,7 @@ def test_every_title_and_legend_fits_inside_its_figure(tmp_path, saved_figures):
                 )
                 if k != 20:
                     setting_run(root, algo, "hopper-medium", seed, 40.0 + k, context_len=k, benchmark="d4rl")
-    report_of(root, tmp_path, curves=True, expected_seeds=2)
+    report_of(root, tmp_path, curves=True, plots=True, expected_seeds=2)
     names = {path.rsplit("/", 1)[1] for path, *_ in saved_figures}
     assert {"halfcheetah_medium_expert.png", f"{long_name}.png", "conditioning__hopper_medium.png"} <= names
     assert [path for path, fits, *_ in saved_figures if not fits] == []

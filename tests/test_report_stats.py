@@ -54,7 +54,7 @@ def make_sweep(root):
 def text(tmp_path_factory):
     root = make_sweep(tmp_path_factory.mktemp("runs"))
     out = tmp_path_factory.mktemp("results")
-    md = report.main(report.Args(runs=str(root), out=str(out), bootstrap_reps=REPS, curves=False))
+    md = report.main(report.Args(runs=str(root), out=str(out), bootstrap_reps=REPS, plots=False))
     return md, out, root
 
 
@@ -126,7 +126,7 @@ def test_unequal_seeds_use_the_common_seeds_and_name_the_rest(tmp_path):
     make_run(root, "fbc", "walker2d-medium", 0, 50.0)
     make_run(root, "fbc", "walker2d-medium", 1, 60.0)
     make_run(root, "fbc", "walker2d-medium", 2, 0.0, finished=False)
-    md, _ = aggregate_section(load_runs(root)[0], ["fbc"], tmp_path / "out", REPS, 0)
+    md, _ = aggregate_section(load_runs(root)[0], ["fbc"], tmp_path / "out", REPS, 0, plots=False)
     line = next(line for line in md if line.startswith("- FBC"))
     assert "4 runs, 2 of 2 datasets × 2 seeds" in line
     assert "left out to give every dataset the same seeds: `hopper-medium` seed 2" in line
@@ -135,8 +135,13 @@ def test_unequal_seeds_use_the_common_seeds_and_name_the_rest(tmp_path):
 
 @pytest.mark.slow  # the aggregate PNGs, drawn three times
 def test_pngs_are_written_and_the_same_seed_gives_the_same_report(text, tmp_path):
-    md, out, root = text
-    pngs = sorted((out / "aggregates").glob("*.png"))
+    _, _, root = text
+    drawn = {}
+    for name, seed in (("out", 0), ("again", 0), ("seed1", 1)):
+        args = dict(bootstrap_reps=REPS, bootstrap_seed=seed, curves=False)
+        drawn[name] = report.main(report.Args(runs=str(root), out=str(tmp_path / name), **args))
+        drawn[name] = drawn[name].replace(str(tmp_path / name), "")
+    pngs = sorted((tmp_path / "out" / "aggregates").glob("*.png"))
     names = {p.name for p in pngs}
     for metric in ("final", "best"):
         assert {
@@ -146,12 +151,8 @@ def test_pngs_are_written_and_the_same_seed_gives_the_same_report(text, tmp_path
         } <= names
     assert {"d4rl_iqm_steps.png", "d4rl_iqm_wallclock.png"} <= names
     assert all(p.stat().st_size > 1000 for p in pngs)
-    again = report.main(report.Args(runs=str(root), out=str(tmp_path / "again"), bootstrap_reps=REPS, curves=False))
-    assert again.replace(str(tmp_path / "again"), "") == md.replace(str(out), "")
-    other_seed = report.main(
-        report.Args(runs=str(root), out=str(tmp_path / "seed1"), bootstrap_reps=REPS, bootstrap_seed=1, curves=False)
-    )
-    assert other_seed.split("## Aggregate")[1] != md.split("## Aggregate")[1]  # the seed is used
+    assert drawn["again"] == drawn["out"]
+    assert drawn["seed1"].split("## Aggregate")[1] != drawn["out"].split("## Aggregate")[1]  # the seed is used
 
 
 def test_the_vectorized_statistics_equal_rliables():
@@ -200,7 +201,7 @@ def test_ablation_runs_stay_out_of_the_paper_tables_and_get_their_sections(tmp_p
             make_setting_run(root, "fbc", "hopper-medium", seed, fbc_score, data_fraction=f)
             make_setting_run(root, "dt", "hopper-medium", seed, dt_score, data_fraction=f)
     md = report.main(
-        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False, expected_seeds=2)
+        report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, plots=False, expected_seeds=2)
     )
     table1 = md.split("## Table 1: sparsified D4RL, normalized score — final evaluation")[1].split("##")[0]
     assert "| Hopper - Medium | 50.00 ± 0.00 | **60.00 ± 0.00** |" in table1  # DT, FBC: the paper's runs only
@@ -285,7 +286,7 @@ def test_ablation_sentences_compare_settings_on_the_seeds_they_share(tmp_path):
     make_run(root, "dt", "hopper-medium", 1, 20.0)  # seed 1 only: paired with FBC's 10
     make_setting_run(root, "fbc", "hopper-medium", 0, 60.0, reward="dense")
     make_setting_run(root, "dt", "hopper-medium", 0, 70.0, reward="dense")
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, plots=False))
     assert "Best top percent by final score per dataset; FBC: Hopper - Medium 10%." in md
     assert (
         "| Hopper - Medium | 20.00 ± 0.00 (n=1) | 70.00 ± 0.00 (n=1) | 35.00 ± 25.00 (n=2) | 60.00 ± 0.00 (n=1) "
@@ -307,7 +308,7 @@ def test_ablation_rows_keep_each_dataset_apart(tmp_path):
     make_run(root, "fbc", "lift-mg-dense", 0, 0.3, folder="z_last")  # sparse on the dense file: not lift-mg's row
     for k, score in ((20, 50.0), (5, 30.0)):  # no split in the file's name: no row of the paper's tables
         make_setting_run(root, "dt", "hopper_sac", 0, score, benchmark="d4rl", context_len=k)
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, plots=False))
     filt = md.split("### How much to filter (top percent)")[1].split("###")[0]
     assert "| Hopper - Medium | 90.50 ± 0.00 (n=1) | 60.00 ± 0.00 (n=1) |" in filt
     assert (
@@ -332,12 +333,12 @@ def test_an_ablation_that_mixes_budgets_says_so(tmp_path):
     for run in (root / "fbc__lift-mg__s0", quick_lift):
         config = json.loads((run / "config.json").read_text())
         (run / "config.json").write_text(json.dumps({**config, "steps_per_epoch": 4000, "batch_size": 100}))
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "a"), bootstrap_reps=100, curves=False))
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "a"), bootstrap_reps=100, plots=False))
     assert "Mixed budgets" not in md  # Hopper's configs have no batch size: nothing to compare there
     for run, steps in ((root / "fbc__hopper-medium__s0", 1000), (quick, 500)):
         config = json.loads((run / "config.json").read_text())
         (run / "config.json").write_text(json.dumps({**config, "steps_per_epoch": steps, "batch_size": 100}))
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "b"), bootstrap_reps=100, curves=False))
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "b"), bootstrap_reps=100, plots=False))
     section = md.split("### How much data (fraction of the trajectories)")[1]
     assert "**Mixed budgets**: FBC on Hopper - Medium: 1,000 steps × batch 100 and 2,000 steps × batch 100." in section
 
@@ -348,7 +349,7 @@ def test_ablation_sentences_average_within_a_benchmark(tmp_path):
     for dataset, with_return, without in (("hopper-medium", 50.0, 30.0), ("lift-mg", 0.6, 0.2)):
         make_run(root, "dt", dataset, 0, with_return)
         make_setting_run(root, "dt", dataset, 0, without, condition_on_return=False)
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, plots=False))
     assert (
         "Return conditioning minus none (final score, mean over datasets): DT K=1: +0.40 over 1 robomimic (MG) "
         "dataset; DT K=20: +20.00 over 1 sparsified D4RL dataset."
@@ -414,7 +415,7 @@ def test_the_equal_training_time_sentence_matches_a_hand_computation(tmp_path):
     for seed in (0, 1):
         make_run(root, "fbc", "hopper-medium", seed, 70.0, best=60.0)
         set_summary(make_run(root, "dt", "hopper-medium", seed, 90.0, best=(40.0, 80.0)[seed]), train_seconds=12.0)
-    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, curves=False))
+    md = report.main(report.Args(runs=str(root), out=str(tmp_path / "out"), bootstrap_reps=100, plots=False))
     assert (
         "- Hopper - Medium: within 7 s of training (the longest run of FBC, the method that trains in the least time), "
         "the best score reached: "
