@@ -357,11 +357,18 @@ def clock_time(end: float, now: float) -> str:
     return time.strftime(fmt, time.localtime(end))
 
 
+def algo_of(run_dir: str) -> str:
+    """The algorithm of a run folder benchmark.sh names <algo>__<dataset>__s<seed>."""
+    return Path(run_dir).name.split("__")[0]
+
+
 def eta_line(status_dir: Path, since: float, at_once: int, estimate: Path, index: int, run_dirs, now: float) -> str:
     """benchmark.sh's line after run `index` ends: the runs done of the total, the run-hours left and when the
     last run ends with `at_once` runs at once. A run's time to go comes from estimate.json, scaled by what the
-    finished runs took against their projection; without one, from the finished runs of its algorithm (else of
-    all). A run is done when its status file is in `status_dir`, running when its log began at `since` or later."""
+    finished runs of its algorithm took against their projection (before one has finished, the finished runs of
+    all: BC's start-up says little of DT's step); without estimate.json, from the finished runs of its algorithm
+    (else of all). A run is done when its status file is in `status_dir`, running when its log began at `since`
+    or later."""
     try:
         projected = {os.path.abspath(k): v for k, v in json.loads(estimate.read_text())["runs"].items()}
     except (OSError, ValueError, KeyError, AttributeError):
@@ -377,14 +384,18 @@ def eta_line(status_dir: Path, since: float, at_once: int, estimate: Path, index
             running.append((run_dir, now - began))
         else:
             queued.append(run_dir)
-    with_projection = [(projected[os.path.abspath(d)], s) for d, s in finished if os.path.abspath(d) in projected]
-    scale = sum(s for _, s in with_projection) / sum(p for p, _ in with_projection) if with_projection else 1.0
+    with_projection = [(algo_of(d), projected[os.path.abspath(d)], s) for d, s in finished
+                       if os.path.abspath(d) in projected]  # fmt: skip
+
+    def scale(algo: str) -> float:
+        """What the finished runs of `algo` (else of all) took, over what they were projected to take."""
+        pairs = [(p, s) for a, p, s in with_projection if a == algo] or [(p, s) for _, p, s in with_projection]
+        return sum(s for _, s in pairs) / sum(p for p, _ in pairs) if pairs else 1.0
 
     def to_take(run_dir: str) -> Optional[float]:
         if os.path.abspath(run_dir) in projected:
-            return projected[os.path.abspath(run_dir)] * scale
-        algo = Path(run_dir).name.split("__")[0]
-        same = [s for d, s in finished if Path(d).name.split("__")[0] == algo] or [s for _, s in finished]
+            return projected[os.path.abspath(run_dir)] * scale(algo_of(run_dir))
+        same = [s for d, s in finished if algo_of(d) == algo_of(run_dir)] or [s for _, s in finished]
         return float(np.mean(same)) if same else None
 
     head = f"[{time.strftime('%H:%M:%S', time.localtime(now))}] done {done}/{len(run_dirs)}"

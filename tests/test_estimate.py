@@ -169,6 +169,14 @@ def test_the_eta_line_takes_the_estimate_scaled_by_the_finished_runs(tmp_path):
     assert (
         ", 0.1 run-hours left, ETA 22:05 (2 at once)" in no_estimate
     )  # each run as long as the BC run: 100 + 2 x 200 s
+    # once a DT run has finished too, at its projection, the DT runs take DT's scale and the BC runs BC's (10x):
+    # queued BC 1000 s, DT 7200 s, one at once (one scale for all, 1.24, would say 2.5 h and 00:31)
+    status5, dirs5 = sweep_folder(tmp_path / "e", [(now - 1100, now - 100, 0), (now - 3700, now - 100, 0),
+                                                   (None, None, 0), (None, None, 0)])  # fmt: skip
+    projected5 = {d: s for d, s in zip(dirs5, [100.0, 3600.0, 100.0, 7200.0])}
+    (tmp_path / "e.json").write_text(json.dumps({"runs": projected5}))
+    line = cost.eta_line(status5, now - 4000, 1, tmp_path / "e.json", 1, dirs5, now)
+    assert line == f"[22:00:00] done 2/4, 2.3 run-hours left, ETA tomorrow 00:16 (1 at once); {dirs5[1]} exit 0"
     status2, dirs2 = sweep_folder(tmp_path / "b", [(now - 300, now - 100, 0), (now - 300, now - 60, 0),
                                                    (None, None, 0), (None, None, 0)])  # fmt: skip
     line = cost.eta_line(status2, now - 400, 1, tmp_path / "none.json", 1, dirs2, now)
